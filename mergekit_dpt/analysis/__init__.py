@@ -1,0 +1,18 @@
+"""Skill-conflict analysis: activation masks, Overlap(K), layer-group categories, as data."""
+
+from mergekit_dpt.analysis.api import DEFAULT_K, analyze, parse_k_list
+from mergekit_dpt.analysis.groups import GroupRules, assign_groups, auto_group
+from mergekit_dpt.analysis.report import AnalysisReport, GroupCounts, KResult, PairCounts
+
+__all__ = [
+    "DEFAULT_K",
+    "AnalysisReport",
+    "GroupCounts",
+    "GroupRules",
+    "KResult",
+    "PairCounts",
+    "analyze",
+    "assign_groups",
+    "auto_group",
+    "parse_k_list",
+]

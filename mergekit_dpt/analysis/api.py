@@ -1,0 +1,113 @@
+"""``mergekit_dpt.analyze``: the Python face of ``dptmerge analyze``."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+from mergekit_dpt.analysis.groups import GroupRules, assign_groups
+from mergekit_dpt.analysis.overlap import (
+    SCOPES,
+    Progress,
+    build_results,
+    cosine_matrix,
+    count_masks,
+    thresholds_for,
+)
+from mergekit_dpt.analysis.report import AnalysisReport
+from mergekit_dpt.errors import ParameterError
+from mergekit_dpt.select import TieRule, check_percent
+from mergekit_dpt.select.radix import scope_sizes
+from mergekit_dpt.taskvector import TaskVector
+from mergekit_dpt.taskvector.loading import PathLike, load_inputs, metadata_of
+from mergekit_dpt.taskvector.source import VectorSource
+
+DEFAULT_K = (1.0, 10.0, 25.0, 50.0)
+
+
+def parse_k_list(values: str | Sequence[float]) -> list[float]:
+    """``"1,10,25,50"`` or a sequence, validated to (0, 100], sorted, de-duplicated."""
+    if isinstance(values, str):
+        try:
+            items = [float(v) for v in values.split(",") if v.strip()]
+        except ValueError:
+            raise ParameterError(f"--k expects comma-separated percentages such as 1,10,25,50, got {values!r}") from None
+    else:
+        items = [float(v) for v in values]
+    if not items:
+        raise ParameterError("--k needs at least one percentage")
+    for v in items:
+        check_percent(v)
+    return sorted(set(items))
+
+
+def analyze(
+    inputs: Sequence[PathLike | TaskVector],
+    *,
+    base: PathLike | None = None,
+    names: Sequence[str] | None = None,
+    k: Sequence[float] | str = DEFAULT_K,
+    scope: str = "global",
+    rule: TieRule | str = TieRule.EXACT_COUNT,
+    groups: Sequence[str] | GroupRules | None = None,
+    include: str | None = None,
+    exclude: str | None = None,
+    allow_missing: bool = False,
+    allow_nonfinite: bool = False,
+    task_vectors: bool = False,
+    progress: Progress | None = None,
+) -> AnalysisReport:
+    """Skill-conflict analysis of two or more task vectors (or fine-tuned checkpoints with ``base``).
+
+    Returns an :class:`~mergekit_dpt.analysis.report.AnalysisReport` with Overlap(K) for every K,
+    per-group category counts, pairwise overlaps with sign agreement, and cosine similarities.
+    """
+    if len(inputs) < 2:
+        raise ParameterError("analyze needs at least two task vectors (or fine-tuned checkpoints with --base)")
+    if scope not in SCOPES:
+        raise ParameterError(f"unknown --scope {scope!r}; choose one of {', '.join(SCOPES)}")
+    percents = parse_k_list(k)
+    tie_rule = TieRule.parse(rule)
+    loaded = load_inputs(inputs, base=base, names=names, task_vectors=task_vectors,
+                         allow_missing=allow_missing, include=include, exclude=exclude)
+    rules, group_source = _rules(groups, loaded)
+    group_of, order = assign_groups(loaded.keys, rules)
+    scope_of = _scope_ids(loaded.keys, group_of, order, scope)
+    sources = [VectorSource(v.vector, loaded.keys, label=v.label, finite=not allow_nonfinite) for v in loaded.vectors]
+    sizes = scope_sizes(sources[0], scope_of)
+    selections = thresholds_for(sources, percents, scope, scope_of, sizes, tie_rule)
+    counts = count_masks(sources, loaded.keys, group_of, scope_of, percents, selections, tie_rule, progress)
+    tasks = [v.name for v in loaded.vectors]
+    cos, norms = cosine_matrix(counts.dots)
+    return AnalysisReport(
+        tasks=tasks,
+        num_params=sum(counts.sizes.values()),
+        scope=scope,
+        rule=tie_rule.value,
+        group_source=group_source,
+        group_order=[g for g in order if g in counts.sizes],
+        results=build_results(counts, tasks, percents, order, selections, scope),
+        cosine=cos,
+        norms=dict(zip(tasks, norms)),
+        skipped=loaded.skipped,
+        inputs=[v.label for v in loaded.vectors],
+    )
+
+
+def _rules(groups: Sequence[str] | GroupRules | None, loaded: object) -> tuple[GroupRules | None, str]:
+    if isinstance(groups, GroupRules):
+        return groups, "user"
+    if groups:
+        return GroupRules.from_strings(groups), "user"
+    stored = GroupRules.from_metadata(metadata_of(loaded))  # type: ignore[arg-type]
+    if stored is not None:
+        return stored, "metadata"
+    return None, "auto"
+
+
+def _scope_ids(keys: Sequence[str], group_of: dict[str, str], order: Sequence[str], scope: str) -> dict[str, int]:
+    if scope == "group":
+        index = {g: i for i, g in enumerate(order)}
+        return {k: index[group_of[k]] for k in keys}
+    if scope == "tensor":
+        return {k: i for i, k in enumerate(keys)}
+    return dict.fromkeys(keys, 0)

@@ -1,0 +1,225 @@
+"""Activation masks M_t^(K), Overlap(K) and the per-group Plan-only / Pred-only / Conflict / Not-activated
+counts, accumulated tensor by tensor.
+
+For each task and K the exact top-K% selection (:mod:`mergekit_dpt.select`) gives a threshold; a
+counting pass then reads every tensor of every task once. Masks at growing K are nested, so each
+coordinate gets a *level* per task (how many of the K's masks hold it) and one ``bincount`` of the
+joint levels per tensor yields every count at every K at once: per task, conflict, union, and, from
+the pairwise level histograms with a sign bit, intersections and sign agreement.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from mergekit_dpt.analysis.report import GroupCounts, KResult, PairCounts
+from mergekit_dpt.select import MappingSource, Selection, TensorSource, TieRule, keep_count, select_ranks, select_scoped
+from mergekit_dpt.select.keys import key_dtype, magnitude_keys
+
+SCOPES = ("global", "group", "tensor")
+_MAX_JOINT_BINS = 1 << 20
+
+Progress = Callable[[str, int, int], None]  # (stage, done, total)
+
+
+@dataclass
+class _Counts:
+    """Histograms accumulated over the tensors (per group: joint levels; overall: pairs)."""
+
+    joint: dict[str, list[np.ndarray]]  # group -> per K-chunk flat joint-level histogram
+    pairs: list[np.ndarray]  # per K-chunk: (pairs, B*B*2) histogram
+    sizes: dict[str, int]
+    dots: np.ndarray  # task x task sums of products (float64)
+
+
+def k_chunks(num_k: int, num_tasks: int) -> list[range]:
+    """Split the K list so that each chunk's joint histogram (levels + 1) ** tasks stays small."""
+    size = num_k
+    while size > 1 and (size + 1) ** num_tasks > _MAX_JOINT_BINS:
+        size -= 1
+    if (size + 1) ** num_tasks > _MAX_JOINT_BINS:
+        raise ValueError(f"{num_tasks} task vectors are too many to analyse jointly (at most 19)")
+    return [range(i, min(i + size, num_k)) for i in range(0, num_k, size)]
+
+
+def thresholds_for(
+    sources: Sequence[TensorSource],
+    percents: Sequence[float],
+    scope: str,
+    scope_of: Mapping[str, int],
+    sizes: Mapping[int, int],
+    rule: TieRule,
+) -> list[list[dict[int, Selection]]] | None:
+    """selections[task][k_index][scope_id], or None for the per-tensor scope (done inline)."""
+    if scope == "tensor":
+        return None
+    requests = [(s, keep_count(sizes[s], p)) for p in percents for s in sorted(sizes)]
+    out = []
+    for src in sources:
+        flat = select_scoped(src, requests, rule, scope_of)
+        per_k: list[dict[int, Selection]] = []
+        for i in range(len(percents)):
+            chunk = flat[i * len(sizes) : (i + 1) * len(sizes)]
+            per_k.append({s: sel for (s, _), sel in zip(requests[i * len(sizes) :], chunk)})
+        out.append(per_k)
+    return out
+
+
+def count_masks(
+    sources: Sequence[TensorSource],
+    names: Sequence[str],
+    group_of: Mapping[str, str],
+    scope_of: Mapping[str, int],
+    percents: Sequence[float],
+    selections: list[list[dict[int, Selection]]] | None,
+    rule: TieRule,
+    progress: Progress | None = None,
+) -> _Counts:
+    """The counting pass: one read of every tensor of every task."""
+    num_tasks, num_k = len(sources), len(percents)
+    chunks = k_chunks(num_k, num_tasks)
+    pairs = list(itertools.combinations(range(num_tasks), 2))
+    counts = _Counts({}, [np.zeros((len(pairs), (len(c) + 1) ** 2 * 2), np.int64) for c in chunks], {},
+                     np.zeros((num_tasks, num_tasks)))
+    for index, name in enumerate(names):
+        values = [src.values(name) for src in sources]
+        kdtype = key_dtype(v.dtype for v in values)
+        keys = [magnitude_keys(v, kdtype) for v in values]
+        sels = _selections_of(name, values, selections, scope_of, percents, rule)
+        group = group_of[name]
+        counts.sizes[group] = counts.sizes.get(group, 0) + values[0].numel()
+        joint = counts.joint.setdefault(group, [np.zeros((len(c) + 1) ** num_tasks, np.int64) for c in chunks])
+        signs = [torch.sign(v.reshape(-1)) for v in values]
+        for c, chunk in enumerate(chunks):
+            levels = [_levels(name, keys[t], [sels[t][i] for i in chunk]) for t in range(num_tasks)]
+            joint[c] += _joint_hist(levels, len(chunk) + 1)
+            for p, (a, b) in enumerate(pairs):
+                counts.pairs[c][p] += _pair_hist(levels[a], levels[b], signs[a] == signs[b], len(chunk) + 1)
+        for a in range(num_tasks):
+            for b in range(a, num_tasks):
+                counts.dots[a, b] += float(torch.dot(values[a].reshape(-1), values[b].reshape(-1)))
+        if progress is not None:
+            progress("count", index + 1, len(names))
+    return counts
+
+
+def _selections_of(
+    name: str,
+    values: Sequence[torch.Tensor],
+    selections: list[list[dict[int, Selection]]] | None,
+    scope_of: Mapping[str, int],
+    percents: Sequence[float],
+    rule: TieRule,
+) -> list[list[Selection]]:
+    if selections is not None:
+        return [[per_k[i][scope_of[name]] for i in range(len(percents))] for per_k in selections]
+    n = values[0].numel()
+    counts = [keep_count(n, p) for p in percents]
+    return [select_ranks(MappingSource({name: v}), counts, rule) for v in values]
+
+
+def _levels(name: str, keys: torch.Tensor, sels: Sequence[Selection]) -> torch.Tensor:
+    """How many of the (nested) masks hold each coordinate."""
+    level = torch.zeros(keys.numel(), dtype=torch.int64)
+    for sel in sels:
+        level += sel.mask_keys(name, keys)
+    return level
+
+
+def _joint_hist(levels: Sequence[torch.Tensor], base: int) -> np.ndarray:
+    index = torch.zeros_like(levels[0])
+    for level in levels:  # task 0 is the most significant digit, so a C-order reshape gives axis t = task t
+        index = index * base + level
+    return torch.bincount(index, minlength=base ** len(levels)).numpy()
+
+
+def _pair_hist(a: torch.Tensor, b: torch.Tensor, same_sign: torch.Tensor, base: int) -> np.ndarray:
+    index = (a * base + b) * 2 + same_sign.to(torch.int64)
+    return torch.bincount(index, minlength=base * base * 2).numpy()
+
+
+def group_counts(
+    joint: np.ndarray, num_tasks: int, local_k: int, chunk_len: int, tasks: Sequence[str], name: str, size: int
+) -> GroupCounts:
+    """The four categories at the ``local_k``-th K of a chunk, from a joint level histogram."""
+    hist = joint.reshape((chunk_len + 1,) * num_tasks)
+    need = chunk_len - local_k  # level a coordinate needs to be in this K's mask
+    grids = np.meshgrid(*[np.arange(chunk_len + 1)] * num_tasks, indexing="ij")
+    active = [g >= need for g in grids]
+    n_active = sum(a.astype(np.int64) for a in active)
+    only = {tasks[t]: int(hist[active[t] & (n_active == 1)].sum()) for t in range(num_tasks)}
+    conflict = int(hist[n_active >= 2].sum())
+    inactive = int(hist[n_active == 0].sum())
+    return GroupCounts(name, size, only, conflict, inactive)
+
+
+def pair_counts(hist: np.ndarray, local_k: int, chunk_len: int, a: str, b: str) -> PairCounts:
+    grid = hist.reshape(chunk_len + 1, chunk_len + 1, 2)
+    need = chunk_len - local_k
+    in_a = int(grid[need:, :, :].sum())
+    in_b = int(grid[:, need:, :].sum())
+    inter = int(grid[need:, need:, :].sum())
+    same = int(grid[need:, need:, 1].sum())
+    return PairCounts(a, b, inter, in_a + in_b - inter, same)
+
+
+def build_results(
+    counts: _Counts,
+    tasks: Sequence[str],
+    percents: Sequence[float],
+    group_order: Sequence[str],
+    selections: list[list[dict[int, Selection]]] | None,
+    scope: str,
+) -> list[KResult]:
+    num_tasks = len(tasks)
+    chunks = k_chunks(len(percents), num_tasks)
+    pairs = list(itertools.combinations(range(num_tasks), 2))
+    results = []
+    for c, chunk in enumerate(chunks):
+        for local, i in enumerate(chunk):
+            groups = [
+                group_counts(counts.joint[g][c], num_tasks, local, len(chunk), tasks, g, counts.sizes[g])
+                for g in group_order
+                if g in counts.joint
+            ]
+            conflict = sum(g.conflict for g in groups)
+            union = sum(g.union for g in groups)
+            pair_list = [pair_counts(counts.pairs[c][p], local, len(chunk), tasks[a], tasks[b])
+                         for p, (a, b) in enumerate(pairs)]
+            active = _active_counts(counts, c, local, len(chunk), tasks)
+            thresholds = {
+                tasks[t]: (selections[t][i][0].threshold if selections is not None and scope == "global" else None)
+                for t in range(num_tasks)
+            }
+            results.append(KResult(float(percents[i]), active, conflict, union, groups, pair_list, thresholds))
+    return results
+
+
+def _active_counts(counts: _Counts, chunk: int, local: int, chunk_len: int, tasks: Sequence[str]) -> dict[str, int]:
+    num_tasks = len(tasks)
+    need = chunk_len - local
+    out = dict.fromkeys(tasks, 0)
+    for joint in counts.joint.values():
+        hist = joint[chunk].reshape((chunk_len + 1,) * num_tasks)
+        for t, task in enumerate(tasks):
+            index = [slice(None)] * num_tasks
+            index[t] = slice(need, None)
+            out[task] += int(hist[tuple(index)].sum())
+    return out
+
+
+def cosine_matrix(dots: np.ndarray) -> tuple[list[list[float | None]], list[float]]:
+    n = dots.shape[0]
+    norms = [math.sqrt(max(float(dots[i, i]), 0.0)) for i in range(n)]
+    cos: list[list[float | None]] = [[None] * n for _ in range(n)]
+    for a in range(n):
+        for b in range(n):
+            d = dots[min(a, b), max(a, b)]
+            cos[a][b] = float(d / (norms[a] * norms[b])) if norms[a] and norms[b] else None
+    return cos, norms

@@ -1,0 +1,62 @@
+"""``dptmerge extract``: tau = finetuned - base, written as a task-vector file."""
+
+from __future__ import annotations
+
+import click
+
+from mergekit_dpt.cli.common import allow_flags, echo_json, include_exclude, progress_bar, quiet_flag, stderr_console
+
+
+@click.command("extract")
+@click.argument("finetuned", type=click.Path(dir_okay=True))
+@click.option("--base", required=True, type=click.Path(dir_okay=True), help="The pretrained checkpoint theta_0.")
+@click.option("-o", "--output", required=True, type=click.Path(dir_okay=True), help="Task-vector file to write.")
+@click.option(
+    "--dtype",
+    type=click.Choice(["float32", "float64", "bfloat16", "float16", "same"]),
+    default="float32",
+    show_default=True,
+    help="Dtype of the stored vector ('same' keeps each tensor's dtype).",
+)
+@include_exclude
+@allow_flags
+@quiet_flag
+@click.option("--json", "as_json", is_flag=True, help="Print a JSON summary on stdout.")
+def extract(
+    finetuned: str,
+    base: str,
+    output: str,
+    dtype: str,
+    include: str | None,
+    exclude: str | None,
+    allow_missing: bool,
+    allow_nonfinite: bool,
+    quiet: bool,
+    as_json: bool,
+) -> None:
+    """Write the task vector FINETUNED - BASE to OUTPUT, one tensor at a time.
+
+    Only floating tensors take part (integer and bool buffers belong to the base). The output's
+    metadata marks it as a task vector of BASE, so 'analyze' and 'merge' recognise it and refuse
+    a different --base.
+    """
+    from mergekit_dpt.taskvector.extract import extract as run_extract
+
+    with progress_bar("extracting", quiet) as update:
+        summary = run_extract(
+            base, finetuned, output, dtype=dtype, include=include, exclude=exclude,
+            allow_missing=allow_missing, allow_nonfinite=allow_nonfinite,
+            progress=lambda done, total: update(done, total),
+        )
+    if as_json:
+        echo_json({
+            "output": [str(p) for p in summary.output], "tensors": summary.tensors,
+            "num_params": summary.num_params, "skipped": summary.skipped,
+            "max_abs": summary.max_abs, "norm": summary.norm,
+        })
+        return
+    click.echo(f"wrote {summary.output[0]}: {summary.tensors} tensors, {summary.num_params:,} coordinates, "
+               f"|tau| max {summary.max_abs:.4g}, norm {summary.norm:.4g}")
+    if summary.skipped:
+        stderr_console().print(f"[yellow]left out {len(summary.skipped)} tensor(s) not in every input "
+                               f"(--allow-missing): {', '.join(summary.skipped[:8])}[/yellow]")

@@ -1,0 +1,49 @@
+"""Tool version and the provenance record written into every output's metadata."""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from collections.abc import Mapping
+from importlib import metadata
+from typing import Any
+
+METADATA_KEY = "mergekit_dpt"  # safetensors metadata key holding the JSON provenance record
+
+
+def tool_version() -> str:
+    """The installed version of the ``mergekit-dpt`` distribution."""
+    try:
+        return metadata.version("mergekit-dpt")
+    except metadata.PackageNotFoundError:  # running from a source tree that is not installed
+        return "0+unknown"
+
+
+def provenance(kind: str, **fields: Any) -> dict[str, str]:
+    """A safetensors metadata dict: ``{"mergekit_dpt": json}`` plus ``format: pt``.
+
+    ``kind`` says what the file is (``task_vector``, ``merge``, ``material``, ``mask``, ...); the
+    other fields (inputs, parameters, seed, ...) must be JSON-serialisable.
+    """
+    record: dict[str, Any] = {
+        "kind": kind,
+        "tool": "mergekit_dpt",
+        "version": tool_version(),
+        "command": " ".join(sys.argv) if sys.argv and sys.argv[0] else "",
+        "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    }
+    record.update(fields)
+    return {"format": "pt", METADATA_KEY: json.dumps(record, sort_keys=True, default=str)}
+
+
+def read_provenance(meta: Mapping[str, str]) -> dict[str, Any] | None:
+    """The provenance record of a file's metadata, or ``None`` if it has none."""
+    raw = meta.get(METADATA_KEY)
+    if raw is None:
+        return None
+    try:
+        value = json.loads(raw)
+    except json.JSONDecodeError:
+        return None
+    return value if isinstance(value, dict) else None

@@ -1,0 +1,98 @@
+"""``extract``: write tau = finetuned - base to a task-vector file, streamed tensor by tensor."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+
+from mergekit_dpt.errors import ParameterError
+from mergekit_dpt.analysis.groups import GROUPS_METADATA_KEY
+from mergekit_dpt.provenance import provenance
+from mergekit_dpt.taskvector.loading import TASK_VECTOR_KIND, base_identity, filter_keys, load_inputs
+from mergekit_dpt.taskvector.source import check_finite
+from mergekit_dpt.taskvector.stores import Buffers
+
+OUTPUT_DTYPES: dict[str, torch.dtype | None] = {
+    "float32": torch.float32,
+    "float64": torch.float64,
+    "bfloat16": torch.bfloat16,
+    "float16": torch.float16,
+    "same": None,
+}
+
+
+@dataclass(frozen=True)
+class ExtractSummary:
+    output: list[Path]
+    tensors: int
+    num_params: int
+    skipped: list[str] = field(default_factory=list)
+    max_abs: float = 0.0
+    norm: float = 0.0
+
+
+def parse_dtype(name: str) -> torch.dtype | None:
+    try:
+        return OUTPUT_DTYPES[name]
+    except KeyError:
+        raise ParameterError(f"unknown dtype {name!r}; choose one of {', '.join(OUTPUT_DTYPES)}") from None
+
+
+def extract(
+    base: str | os.PathLike[str],
+    finetuned: str | os.PathLike[str],
+    output: str | os.PathLike[str],
+    *,
+    dtype: str = "float32",
+    include: str | None = None,
+    exclude: str | None = None,
+    allow_missing: bool = False,
+    allow_nonfinite: bool = False,
+    progress: Callable[[int, int], None] | None = None,
+) -> ExtractSummary:
+    """Write ``finetuned - base`` (floating tensors only) to ``output`` with task-vector metadata.
+
+    The metadata identifies the base (name, parameter count, header hash, content fingerprint) so
+    later commands recognise the file as a task vector and refuse a mismatched ``--base``. Tied
+    aliases of the base are written once (under their first name) and recorded.
+    """
+    from mergekit_dpt.io import CheckpointWriter, TensorInfo
+
+    out_dtype = parse_dtype(dtype)
+    loaded = load_inputs([finetuned], base=base, allow_missing=allow_missing)
+    base_reader = loaded.base
+    aliases = dict(getattr(base_reader, "aliases", {}))
+    keys = filter_keys([k for k in loaded.keys if k not in aliases], include, exclude)
+    vector = loaded.vectors[0].vector
+    meta = provenance(
+        TASK_VECTOR_KIND,
+        base=base_identity(base_reader),
+        finetuned={"path": str(finetuned), "name": Path(finetuned).name},
+        dtype=dtype,
+        skipped=loaded.skipped,
+        tied={a: c for a, c in aliases.items() if c in keys},
+        include=include,
+        exclude=exclude,
+    )
+    groups = base_reader.metadata().get(GROUPS_METADATA_KEY) or loaded.vectors[0].metadata.get(GROUPS_METADATA_KEY)
+    if groups:
+        meta[GROUPS_METADATA_KEY] = groups
+    specs = [TensorInfo(k, vector.shape(k), out_dtype or base_reader.dtype(k)) for k in keys]
+    buffers = Buffers()
+    max_abs, sq = 0.0, 0.0
+    with CheckpointWriter(output, specs, meta, protect=[base, finetuned]) as writer:
+        for i, key in enumerate(keys):
+            tau = vector.read_into(key, buffers)
+            if not allow_nonfinite:
+                check_finite(key, tau, str(finetuned))
+            if tau.numel():
+                max_abs = max(max_abs, float(tau.abs().max()))
+                sq += float(torch.dot(tau.reshape(-1), tau.reshape(-1)))
+            writer.write(key, tau.to(out_dtype or base_reader.dtype(key)))
+            if progress is not None:
+                progress(i + 1, len(keys))
+    return ExtractSummary(list(writer.files), len(keys), sum(s.numel for s in specs), loaded.skipped, max_abs, sq**0.5)

@@ -1,0 +1,207 @@
+"""Turning command-line inputs into task vectors: fine-tuned checkpoints (against ``--base``) or
+task-vector files (recognised from the metadata ``dptmerge extract`` writes)."""
+
+from __future__ import annotations
+
+import os
+import re
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from mergekit_dpt.errors import BaseMismatchError, CheckpointError, KeyMismatchError, ParameterError, format_names
+from mergekit_dpt.provenance import read_provenance
+from mergekit_dpt.taskvector.stores import TensorStore, floating_keys, store_label
+from mergekit_dpt.taskvector.vector import TaskVector
+
+TASK_VECTOR_KIND = "task_vector"
+PathLike = str | os.PathLike[str]
+
+
+@dataclass(frozen=True)
+class LoadedVector:
+    """One input, as a task vector, with where it came from."""
+
+    name: str
+    vector: TaskVector
+    label: str  # the file, for error messages
+    metadata: Mapping[str, str]
+    is_task_vector_file: bool
+
+
+@dataclass(frozen=True)
+class LoadedInputs:
+    vectors: list[LoadedVector]
+    keys: list[str]  # tensor names analysed / merged (common to every input)
+    skipped: list[str] = field(default_factory=list)  # names left out by allow_missing
+    base: Any = None  # the base reader, when one was given
+
+
+def base_identity(reader: Any) -> dict[str, Any]:
+    """What a task-vector file records about its base, to recognise it later."""
+    return {
+        "path": str(reader.path),
+        "name": Path(reader.path).name,
+        "num_params": reader.num_params(),
+        "header_sha256": reader.header_sha256(),
+        "fingerprint": reader.fingerprint(),
+    }
+
+
+def is_task_vector(metadata: Mapping[str, str]) -> bool:
+    record = read_provenance(metadata)
+    return bool(record) and record.get("kind") == TASK_VECTOR_KIND
+
+
+def check_base(record: Mapping[str, Any] | None, base: Any, label: str) -> None:
+    """BaseMismatchError when a task-vector file was extracted against another base."""
+    recorded = (record or {}).get("base") or {}
+    fingerprint = recorded.get("fingerprint")
+    if fingerprint is None:
+        return
+    if fingerprint != base.fingerprint():
+        raise BaseMismatchError(
+            f"{label} is a task vector of base {recorded.get('name', '?')!r} "
+            f"({recorded.get('num_params', '?')} parameters), but --base is {base.path} "
+            f"({base.num_params()} parameters) with different contents; pass the base it was extracted from"
+        )
+
+
+def default_names(paths: Sequence[str]) -> list[str]:
+    stems = [Path(p).name.split(".")[0] or f"task{i}" for i, p in enumerate(paths)]
+    return [s if stems.count(s) == 1 else f"{s}{i}" for i, s in enumerate(stems)]
+
+
+def parse_names(names: str | Sequence[str] | None, count: int) -> list[str] | None:
+    if names is None:
+        return None
+    items = [n.strip() for n in names.split(",")] if isinstance(names, str) else list(names)
+    if len(items) != count or any(not n for n in items) or len(set(items)) != len(items):
+        raise ParameterError(f"--names needs {count} distinct comma-separated names, got {names!r}")
+    return items
+
+
+def filter_keys(keys: Sequence[str], include: str | None, exclude: str | None) -> list[str]:
+    """Keys matching ``include`` and not ``exclude`` (``re.search``)."""
+    try:
+        inc = re.compile(include) if include else None
+        exc = re.compile(exclude) if exclude else None
+    except re.error as err:
+        raise ParameterError(f"invalid --include/--exclude regex: {err}") from None
+    out = [k for k in keys if (inc is None or inc.search(k)) and not (exc and exc.search(k))]
+    if not out:
+        raise ParameterError(f"no tensor is left after --include {include!r} / --exclude {exclude!r}")
+    return out
+
+
+def load_inputs(
+    inputs: Sequence[PathLike | TaskVector],
+    *,
+    base: PathLike | None = None,
+    names: Sequence[str] | None = None,
+    task_vectors: bool = False,
+    allow_missing: bool = False,
+    include: str | None = None,
+    exclude: str | None = None,
+) -> LoadedInputs:
+    """Resolve every input to a task vector over one common, filtered key set."""
+    from mergekit_dpt.io import open_checkpoint
+
+    labels = [str(i) if not isinstance(i, TaskVector) else f"<task vector {n}>" for n, i in enumerate(inputs)]
+    task_names = list(names) if names is not None else default_names(labels)
+    base_reader = open_checkpoint(base) if base is not None else None
+    loaded = []
+    for name, item, label in zip(task_names, inputs, labels):
+        if isinstance(item, TaskVector):
+            loaded.append(LoadedVector(name, item, label, {}, False))
+            continue
+        reader = open_checkpoint(item)
+        meta = reader.metadata()
+        if is_task_vector(meta) or (task_vectors and base_reader is None):
+            if base_reader is not None:
+                check_base(read_provenance(meta), base_reader, label)
+            loaded.append(LoadedVector(name, TaskVector.from_store(reader), label, meta, True))
+        elif base_reader is None:
+            raise CheckpointError(
+                f"{label} is not a task vector (it has no mergekit_dpt task-vector metadata). Pass --base BASE "
+                f"to use fine-tuned checkpoints, make one with 'dptmerge extract', or pass --task-vectors "
+                f"if the file holds task vectors written by another tool"
+            )
+        else:
+            loaded.append(LoadedVector(name, _diff_vector(base_reader, reader), label, meta, False))
+    keys, skipped = _common_keys(loaded, allow_missing)
+    keys = filter_keys(keys, include, exclude)
+    _check_shapes(loaded, keys)
+    return LoadedInputs(loaded, keys, skipped, base_reader)
+
+
+def _diff_vector(base: TensorStore, finetuned: TensorStore) -> TaskVector:
+    """finetuned - base over the floating tensors both hold (names checked by the caller)."""
+    shared = sorted(set(floating_keys(base)) & set(floating_keys(finetuned)))
+    extra = sorted(set(finetuned.keys()) - set(base.keys()))
+    missing = sorted(set(base.keys()) - set(finetuned.keys()))
+    vector = TaskVector.from_stores(base, finetuned, keys=shared)
+    vector.info.update({"missing_from_finetuned": missing, "not_in_base": extra})
+    return vector
+
+
+def _common_keys(loaded: Sequence[LoadedVector], allow_missing: bool) -> tuple[list[str], list[str]]:
+    sets = [set(v.vector.keys()) for v in loaded]
+    for v in loaded:
+        for problem in ("missing_from_finetuned", "not_in_base"):
+            if v.vector.info.get(problem) and not allow_missing:
+                what = "lacks tensors of the base" if problem == "missing_from_finetuned" else "has tensors the base lacks"
+                names = v.vector.info[problem]
+                raise KeyMismatchError(
+                    f"{v.label} {what}: {format_names(names)}. Pass --allow-missing to use only the shared tensors.",
+                    names if problem == "missing_from_finetuned" else (),
+                    names if problem == "not_in_base" else (),
+                )
+    common = set.intersection(*sets) if sets else set()
+    union = set.union(*sets) if sets else set()
+    if common != union and not allow_missing:
+        ref = loaded[0]
+        for v, keys in zip(loaded[1:], sets[1:]):
+            if keys != sets[0]:
+                missing = sorted(sets[0] - keys)
+                unexpected = sorted(keys - sets[0])
+                raise KeyMismatchError(
+                    f"tensor names differ between {ref.label} and {v.label}: missing from {v.label}: "
+                    f"{format_names(missing) or 'none'}; not in {ref.label}: {format_names(unexpected) or 'none'}. "
+                    f"Pass --allow-missing to use only the shared tensors.",
+                    missing,
+                    unexpected,
+                )
+    if not common:
+        raise KeyMismatchError("the inputs share no floating tensor; nothing to compare")
+    skipped = sorted(union - common)
+    for v in loaded:
+        skipped.extend(n for n in v.vector.info.get("missing_from_finetuned", []) if n not in skipped)
+    return sorted(common), sorted(set(skipped))
+
+
+def _check_shapes(loaded: Sequence[LoadedVector], keys: Sequence[str]) -> None:
+    from mergekit_dpt.errors import ShapeMismatchError
+
+    ref = loaded[0]
+    for v in loaded[1:]:
+        for key in keys:
+            if v.vector.shape(key) != ref.vector.shape(key):
+                raise ShapeMismatchError(
+                    f"tensor {key!r} has shape {list(v.vector.shape(key))} in {v.label} but "
+                    f"{list(ref.vector.shape(key))} in {ref.label}; inputs must share one architecture"
+                )
+
+
+def metadata_of(loaded: LoadedInputs) -> Mapping[str, str]:
+    """The first metadata dict among the inputs (and the base), for group rules and the like."""
+    for v in loaded.vectors:
+        if v.metadata:
+            return v.metadata
+    if loaded.base is not None:
+        return dict(loaded.base.metadata())
+    return {}
+
+
+__all__ = ["LoadedInputs", "LoadedVector", "base_identity", "check_base", "load_inputs", "store_label"]

@@ -1,0 +1,283 @@
+"""Task vectors: tau = finetuned - base, as an immutable value object.
+
+A :class:`TaskVector` is a lazy linear combination of *terms*, each either a difference of two
+checkpoints (``finetuned - base``) or a stored vector (a task-vector file, or an in-memory dict).
+Nothing is read until a tensor is asked for, and then one tensor at a time, so arithmetic on
+vectors of any size is free::
+
+    tv = TaskVector.from_checkpoints("base.safetensors", "plan.safetensors")
+    both = sum([tv_plan, tv_pred])          # sum() works (0 + tv is tv)
+    merged = (0.5 * both).apply_to(base)    # a lazy state dict: base + 0.5 * both
+    (tv_plan - tv_pred).save("diff.safetensors")
+
+Only floating tensors take part; integer and bool tensors (``num_batches_tracked``, masks) are left
+out of the vector and taken from the base by :meth:`TaskVector.apply_to`. Values are computed in
+float32 (float64 stays float64).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+
+from mergekit_dpt.errors import KeyMismatchError, ShapeMismatchError, format_names
+from mergekit_dpt.taskvector.stores import (
+    Buffers,
+    DictStore,
+    TensorStore,
+    check_same_keys,
+    compute_dtype,
+    floating_keys,
+    store_label,
+)
+
+
+@dataclass(frozen=True)
+class _Diff:
+    finetuned: TensorStore
+    base: TensorStore
+
+
+@dataclass(frozen=True)
+class _Stored:
+    store: TensorStore
+
+
+_Term = tuple[float, "_Diff | _Stored"]
+
+
+class TaskVector:
+    """An immutable, lazy task vector over a fixed set of floating tensor names."""
+
+    __slots__ = ("_keys", "_shapes", "_terms", "info")
+
+    def __init__(
+        self,
+        terms: Sequence[_Term],
+        keys: Sequence[str],
+        shapes: Mapping[str, tuple[int, ...]],
+        info: Mapping[str, Any] | None = None,
+    ) -> None:
+        self._terms: tuple[_Term, ...] = tuple(terms)
+        self._keys: tuple[str, ...] = tuple(sorted(keys))
+        self._shapes: dict[str, tuple[int, ...]] = dict(shapes)
+        self.info: dict[str, Any] = dict(info or {})
+
+    # construction ----------------------------------------------------------------------------
+    @classmethod
+    def from_stores(
+        cls, base: TensorStore, finetuned: TensorStore, keys: Sequence[str] | None = None
+    ) -> TaskVector:
+        """tau = finetuned - base over the floating tensors (strict key and shape matching)."""
+        b_label, f_label = store_label(base), store_label(finetuned)
+        if keys is None:
+            check_same_keys(base.keys(), finetuned.keys(), b_label, f_label)
+            keys = floating_keys(base)
+        for key in keys:
+            if base.shape(key) != finetuned.shape(key):
+                raise ShapeMismatchError(
+                    f"tensor {key!r} has shape {list(finetuned.shape(key))} in {f_label} but "
+                    f"{list(base.shape(key))} in {b_label}; both must come from the same architecture"
+                )
+        shapes = {k: base.shape(k) for k in keys}
+        return cls([(1.0, _Diff(finetuned, base))], keys, shapes, {"base": b_label, "finetuned": f_label})
+
+    @classmethod
+    def from_state_dicts(
+        cls, base: Mapping[str, torch.Tensor], finetuned: Mapping[str, torch.Tensor]
+    ) -> TaskVector:
+        return cls.from_stores(DictStore(base, "<base>"), DictStore(finetuned, "<finetuned>"))
+
+    @classmethod
+    def from_checkpoints(cls, base: str | os.PathLike[str], finetuned: str | os.PathLike[str]) -> TaskVector:
+        """tau between two checkpoint files (any format :func:`open_checkpoint` reads)."""
+        from mergekit_dpt.io import open_checkpoint
+
+        return cls.from_stores(open_checkpoint(base), open_checkpoint(finetuned))
+
+    @classmethod
+    def from_store(cls, store: TensorStore, info: Mapping[str, Any] | None = None) -> TaskVector:
+        """A stored vector (every floating tensor of ``store`` is a component of tau)."""
+        keys = floating_keys(store)
+        return cls([(1.0, _Stored(store))], keys, {k: store.shape(k) for k in keys}, info)
+
+    @classmethod
+    def from_dict(cls, tensors: Mapping[str, torch.Tensor]) -> TaskVector:
+        return cls.from_store(DictStore(tensors, "<task vector>"))
+
+    @classmethod
+    def load(cls, path: str | os.PathLike[str]) -> TaskVector:
+        """A task-vector file written by :meth:`save` or ``dptmerge extract``."""
+        from mergekit_dpt.io import open_checkpoint
+        from mergekit_dpt.provenance import read_provenance
+
+        reader = open_checkpoint(path)
+        record = read_provenance(reader.metadata()) or {}
+        return cls.from_store(reader, {"file": str(path), **record})
+
+    # mapping-like access ---------------------------------------------------------------------
+    def keys(self) -> tuple[str, ...]:
+        return self._keys
+
+    def shape(self, key: str) -> tuple[int, ...]:
+        return self._shapes[key]
+
+    def __contains__(self, key: object) -> bool:
+        return key in self._shapes
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._keys)
+
+    def __len__(self) -> int:
+        return len(self._keys)
+
+    def numel(self) -> int:
+        total = 0
+        for shape in self._shapes.values():
+            n = 1
+            for s in shape:
+                n *= s
+            total += n
+        return total
+
+    def __getitem__(self, key: str) -> torch.Tensor:
+        """tau[key] as a fresh float32 (or float64) tensor."""
+        if key not in self._shapes:
+            raise KeyError(key)
+        total: torch.Tensor | None = None
+        for coef, term in self._terms:
+            part = _term_value(term, key)
+            if coef != 1.0:
+                part = part * coef
+            total = part if total is None else _add(total, part)
+        if total is None:  # no terms: the zero vector
+            return torch.zeros(self._shapes[key])
+        return total
+
+    def compute_dtype(self, key: str) -> torch.dtype:
+        """float64 if any input of ``key`` is float64, else float32 (reads headers only)."""
+        dtypes = []
+        for _, term in self._terms:
+            stores = (term.store,) if isinstance(term, _Stored) else (term.finetuned, term.base)
+            dtypes.extend(s.dtype(key) for s in stores)
+        return compute_dtype(*dtypes)
+
+    def read_into(self, key: str, buffers: Buffers) -> torch.Tensor:
+        """tau[key] computed into reusable ``buffers`` (the result is overwritten by the next call)."""
+        if len(self._terms) == 1 and self._terms[0][0] == 1.0:
+            term = self._terms[0][1]
+            n = math.prod(self._shapes[key])
+            if isinstance(term, _Diff) and term.finetuned.dtype(key) == term.base.dtype(key) in _WIDE:
+                dtype = term.base.dtype(key)
+                ft = term.finetuned.get_tensor(key, out=buffers.get("a", n, dtype))
+                base = term.base.get_tensor(key, out=buffers.get("b", n, dtype))
+                return torch.sub(ft, base, out=ft)
+            if isinstance(term, _Stored) and term.store.dtype(key) in _WIDE:
+                return term.store.get_tensor(key, out=buffers.get("a", n, term.store.dtype(key)))
+        return self[key]
+
+    def to_dict(self) -> dict[str, torch.Tensor]:
+        return {k: self[k] for k in self._keys}
+
+    # arithmetic ------------------------------------------------------------------------------
+    def _combine(self, other: TaskVector, sign: float) -> TaskVector:
+        if not isinstance(other, TaskVector):
+            return NotImplemented
+        check_same_keys(self._keys, other._keys, "the left task vector", "the right task vector")
+        for key in self._keys:
+            if self._shapes[key] != other._shapes[key]:
+                raise ShapeMismatchError(
+                    f"tensor {key!r} has shape {list(other._shapes[key])} in one task vector and "
+                    f"{list(self._shapes[key])} in the other"
+                )
+        terms = list(self._terms) + [(sign * c, t) for c, t in other._terms]
+        return TaskVector(terms, self._keys, self._shapes)
+
+    def __add__(self, other: TaskVector) -> TaskVector:
+        return self._combine(other, 1.0)
+
+    def __radd__(self, other: object) -> TaskVector:
+        if isinstance(other, (int, float)) and other == 0:  # sum([...]) starts from 0
+            return self
+        return NotImplemented
+
+    def __sub__(self, other: TaskVector) -> TaskVector:
+        return self._combine(other, -1.0)
+
+    def __neg__(self) -> TaskVector:
+        return self * -1.0
+
+    def __mul__(self, scalar: float) -> TaskVector:
+        if isinstance(scalar, bool) or not isinstance(scalar, (int, float)):
+            return NotImplemented
+        return TaskVector([(float(scalar) * c, t) for c, t in self._terms], self._keys, self._shapes, self.info)
+
+    __rmul__ = __mul__
+
+    def __repr__(self) -> str:
+        return f"TaskVector({len(self._keys)} tensors, {self.numel():,} coordinates, {len(self._terms)} term(s))"
+
+    # use -------------------------------------------------------------------------------------
+    def apply_to(self, base: TensorStore | Mapping[str, torch.Tensor], scale: float = 1.0) -> AppliedModel:
+        """The lazy state dict ``base + scale * tau`` (base dtypes kept; non-float keys from base)."""
+        store = base if not isinstance(base, Mapping) else DictStore(base, "<base>")
+        missing = sorted(set(self._keys) - set(store.keys()))
+        if missing:
+            raise KeyMismatchError(
+                f"the base {store_label(store)} lacks tensors of the task vector: {format_names(missing)}",
+                missing,
+            )
+        return AppliedModel(store, self, scale)
+
+    def save(self, path: str | os.PathLike[str], metadata: Mapping[str, str] | None = None,
+             dtype: torch.dtype = torch.float32, protect: Sequence[str | os.PathLike[str]] = ()) -> None:
+        """Write tau to a safetensors file, streamed tensor by tensor, atomically."""
+        from mergekit_dpt.io import CheckpointWriter, TensorInfo
+
+        specs = [TensorInfo(k, self._shapes[k], dtype) for k in self._keys]
+        with CheckpointWriter(path, specs, metadata, protect=protect) as writer:
+            for key in self._keys:
+                writer.write(key, self[key].to(dtype))
+
+
+_WIDE = (torch.float32, torch.float64)
+
+
+def _term_value(term: _Diff | _Stored, key: str) -> torch.Tensor:
+    if isinstance(term, _Stored):
+        t = term.store.get_tensor(key)
+        return t.to(compute_dtype(t.dtype))
+    ft = term.finetuned.get_tensor(key)
+    base = term.base.get_tensor(key)
+    wide = compute_dtype(ft.dtype, base.dtype)
+    return ft.to(wide) - base.to(wide)
+
+
+def _add(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    wide = compute_dtype(a.dtype, b.dtype)
+    return a.to(wide) + b.to(wide)
+
+
+class AppliedModel(Mapping[str, torch.Tensor]):
+    """A lazy state dict: ``base[key] + scale * tau[key]`` cast to the base dtype."""
+
+    def __init__(self, base: TensorStore, tau: TaskVector, scale: float) -> None:
+        self._base, self._tau, self._scale = base, tau, scale
+
+    def __getitem__(self, key: str) -> torch.Tensor:
+        value = self._base.get_tensor(key)
+        if key not in self._tau:
+            return value
+        wide = compute_dtype(value.dtype)
+        return (value.to(wide) + self._scale * self._tau[key]).to(value.dtype)
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._base.keys())
+
+    def __len__(self) -> int:
+        return len(self._base.keys())

@@ -1,0 +1,33 @@
+"""Small builders shared by the tests (no test hooks in shipped code)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from mergekit_dpt.io import save_file
+
+
+def write(path: Path, tensors: dict[str, torch.Tensor], metadata: dict[str, str] | None = None) -> Path:
+    save_file(tensors, path, metadata)
+    return path
+
+
+def random_model(seed: int, shapes: dict[str, tuple[int, ...]] | None = None) -> dict[str, torch.Tensor]:
+    gen = torch.Generator().manual_seed(seed)
+    shapes = shapes or {
+        "embed.weight": (20, 8),
+        "layers.0.attn.weight": (16, 16),
+        "layers.0.norm.weight": (16,),
+        "layers.1.attn.weight": (16, 16),
+        "layers.1.norm.weight": (16,),
+        "head.weight": (4, 16),
+    }
+    return {k: torch.randn(s, generator=gen) for k, s in shapes.items()}
+
+
+def perturb(model: dict[str, torch.Tensor], seed: int, scale: float = 0.01) -> dict[str, torch.Tensor]:
+    gen = torch.Generator().manual_seed(seed)
+    return {k: v + scale * torch.randn(v.shape, generator=gen) if v.is_floating_point() else v.clone()
+            for k, v in model.items()}
