@@ -94,27 +94,31 @@ def bincount(index: torch.Tensor, bins: int) -> torch.Tensor:
 
 
 class _Histogram:
-    """A histogram of ``bins`` bins fed with index tensors, pooling small ones."""
+    """A histogram of ``bins`` bins fed with index tensors; small ones are pooled in one buffer."""
 
     def __init__(self, bins: int) -> None:
         self.bins = bins
         self.counts = torch.zeros(bins, dtype=torch.int64)
-        self._pending: list[torch.Tensor] = []
-        self._pending_n = 0
+        self._pool: torch.Tensor | None = None
+        self._used = 0
 
     def add(self, index: torch.Tensor) -> None:
-        if index.numel() >= _HIST_CHUNK:
+        n = index.numel()
+        if n >= _HIST_CHUNK:
             self.counts += bincount(index, self.bins)
             return
-        self._pending.append(index.clone())
-        self._pending_n += index.numel()
-        if self._pending_n >= _HIST_CHUNK:
+        if self._pool is None or self._pool.dtype != index.dtype:
             self.flush()
+            self._pool = torch.empty(_HIST_CHUNK, dtype=index.dtype)
+        if self._used + n > _HIST_CHUNK:
+            self.flush()
+        self._pool[self._used : self._used + n] = index
+        self._used += n
 
     def flush(self) -> torch.Tensor:
-        if self._pending:
-            self.counts += bincount(torch.cat(self._pending), self.bins)
-            self._pending, self._pending_n = [], 0
+        if self._pool is not None and self._used:
+            self.counts += bincount(self._pool[: self._used], self.bins)
+            self._used = 0
         return self.counts
 
 

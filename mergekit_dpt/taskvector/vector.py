@@ -223,8 +223,17 @@ class TaskVector:
         return f"TaskVector({len(self._keys)} tensors, {self.numel():,} coordinates, {len(self._terms)} term(s))"
 
     # use -------------------------------------------------------------------------------------
-    def apply_to(self, base: TensorStore | Mapping[str, torch.Tensor], scale: float = 1.0) -> AppliedModel:
-        """The lazy state dict ``base + scale * tau`` (base dtypes kept; non-float keys from base)."""
+    def apply_to(
+        self, base: TensorStore | Mapping[str, torch.Tensor] | str | os.PathLike[str], scale: float = 1.0
+    ) -> AppliedModel:
+        """The lazy state dict ``base + scale * tau`` (base dtypes kept; non-float keys from base).
+
+        ``base`` is a checkpoint path, an open checkpoint, or an in-memory state dict.
+        """
+        if isinstance(base, (str, os.PathLike)):
+            from mergekit_dpt.io import open_checkpoint
+
+            base = open_checkpoint(base)
         store = base if not isinstance(base, Mapping) else DictStore(base, "<base>")
         missing = sorted(set(self._keys) - set(store.keys()))
         if missing:
