@@ -39,7 +39,7 @@ def test_readme_examples_run(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) ->
     assert found, "no runnable README blocks"
     for index, (lang, body) in enumerate(found):
         if lang == "python":
-            exec(compile(body, f"README block {index}", "exec"), namespace)  # noqa: S102
+            exec(compile(body, f"README block {index}", "exec"), namespace)
             continue
         result = subprocess.run(["bash", "-euo", "pipefail", "-c", body], cwd=tmp_path, env=env,
                                 capture_output=True, text=True, timeout=900)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+from mergekit_dpt.analysis.fused import fused_counts
 from mergekit_dpt.analysis.groups import GroupRules, assign_groups
 from mergekit_dpt.analysis.overlap import (
     SCOPES,
@@ -11,6 +12,7 @@ from mergekit_dpt.analysis.overlap import (
     build_results,
     cosine_matrix,
     count_masks,
+    selection_thresholds,
     thresholds_for,
 )
 from mergekit_dpt.analysis.report import AnalysisReport
@@ -30,7 +32,9 @@ def parse_k_list(values: str | Sequence[float]) -> list[float]:
         try:
             items = [float(v) for v in values.split(",") if v.strip()]
         except ValueError:
-            raise ParameterError(f"--k expects comma-separated percentages such as 1,10,25,50, got {values!r}") from None
+            raise ParameterError(
+                f"--k expects comma-separated percentages such as 1,10,25,50, got {values!r}"
+            ) from None
     else:
         items = [float(v) for v in values]
     if not items:
@@ -55,11 +59,14 @@ def analyze(
     allow_nonfinite: bool = False,
     task_vectors: bool = False,
     progress: Progress | None = None,
+    method: str = "auto",
 ) -> AnalysisReport:
     """Skill-conflict analysis of two or more task vectors (or fine-tuned checkpoints with ``base``).
 
     Returns an :class:`~mergekit_dpt.analysis.report.AnalysisReport` with Overlap(K) for every K,
     per-group category counts, pairwise overlaps with sign agreement, and cosine similarities.
+    ``method``: ``"auto"`` (two streaming passes when the threshold buckets are small, else three),
+    ``"fused"`` or ``"three_pass"`` (the results are identical).
     """
     if len(inputs) < 2:
         raise ParameterError("analyze needs at least two task vectors (or fine-tuned checkpoints with --base)")
@@ -74,8 +81,20 @@ def analyze(
     scope_of = _scope_ids(loaded.keys, group_of, order, scope)
     sources = [VectorSource(v.vector, loaded.keys, label=v.label, finite=not allow_nonfinite) for v in loaded.vectors]
     sizes = scope_sizes(sources[0], scope_of)
-    selections = thresholds_for(sources, percents, scope, scope_of, sizes, tie_rule)
-    counts = count_masks(sources, loaded.keys, group_of, scope_of, percents, selections, tie_rule, progress)
+    fused = None
+    if scope != "tensor" and method in ("auto", "fused"):
+        fused = fused_counts(sources, loaded.keys, group_of, scope_of, sizes, percents, tie_rule, progress)
+    if fused is None and method == "fused":
+        raise ParameterError("the two-pass analysis cannot run on these inputs (too many ties in a threshold "
+                             "bucket, too many tasks, or the per-tensor scope); use method='auto'")
+    if method not in ("auto", "fused", "three_pass"):
+        raise ParameterError(f"unknown analysis method {method!r}; choose auto, fused or three_pass")
+    if fused is not None:
+        counts, thresholds = fused
+    else:
+        selections = thresholds_for(sources, percents, scope, scope_of, sizes, tie_rule)
+        counts = count_masks(sources, loaded.keys, group_of, scope_of, percents, selections, tie_rule, progress)
+        thresholds = selection_thresholds(selections)
     tasks = [v.name for v in loaded.vectors]
     cos, norms = cosine_matrix(counts.dots)
     return AnalysisReport(
@@ -85,7 +104,7 @@ def analyze(
         rule=tie_rule.value,
         group_source=group_source,
         group_order=[g for g in order if g in counts.sizes],
-        results=build_results(counts, tasks, percents, order, selections, scope),
+        results=build_results(counts, tasks, percents, order, thresholds, scope),
         cosine=cos,
         norms=dict(zip(tasks, norms)),
         skipped=loaded.skipped,

@@ -71,6 +71,20 @@ def thresholds_for(
     return out
 
 
+class _Work:
+    """Per-task scratch buffers reused across tensors (fresh allocations page-fault)."""
+
+    def __init__(self) -> None:
+        self._bufs: dict[tuple[str, torch.dtype], torch.Tensor] = {}
+
+    def get(self, name: str, n: int, dtype: torch.dtype) -> torch.Tensor:
+        buf = self._bufs.get((name, dtype))
+        if buf is None or buf.numel() < n:
+            buf = torch.empty(max(n, 1), dtype=dtype)
+            self._bufs[(name, dtype)] = buf
+        return buf[:n]
+
+
 def count_masks(
     sources: Sequence[TensorSource],
     names: Sequence[str],
@@ -87,23 +101,31 @@ def count_masks(
     pairs = list(itertools.combinations(range(num_tasks), 2))
     counts = _Counts({}, [np.zeros((len(pairs), (len(c) + 1) ** 2 * 2), np.int64) for c in chunks], {},
                      np.zeros((num_tasks, num_tasks)))
+    work = _Work()
     for index, name in enumerate(names):
-        values = [src.values(name) for src in sources]
+        values = [src.values(name).reshape(-1) for src in sources]
+        n = values[0].numel()
         kdtype = key_dtype(v.dtype for v in values)
-        keys = [magnitude_keys(v, kdtype) for v in values]
+        keys = [magnitude_keys(v, kdtype, out=work.get(f"keys{t}", n, kdtype)) for t, v in enumerate(values)]
         sels = _selections_of(name, values, selections, scope_of, percents, rule)
         group = group_of[name]
-        counts.sizes[group] = counts.sizes.get(group, 0) + values[0].numel()
+        counts.sizes[group] = counts.sizes.get(group, 0) + n
         joint = counts.joint.setdefault(group, [np.zeros((len(c) + 1) ** num_tasks, np.int64) for c in chunks])
-        signs = [torch.sign(v.reshape(-1)) for v in values]
+        negative = [torch.lt(v, 0, out=work.get(f"neg{t}", n, torch.bool)) for t, v in enumerate(values)]
         for c, chunk in enumerate(chunks):
-            levels = [_levels(name, keys[t], [sels[t][i] for i in chunk]) for t in range(num_tasks)]
-            joint[c] += _joint_hist(levels, len(chunk) + 1)
+            base = len(chunk) + 1
+            levels = [_levels(name, keys[t], [sels[t][i] for i in chunk], work, t) for t in range(num_tasks)]
             for p, (a, b) in enumerate(pairs):
-                counts.pairs[c][p] += _pair_hist(levels[a], levels[b], signs[a] == signs[b], len(chunk) + 1)
+                same = torch.eq(negative[a], negative[b], out=work.get("same", n, torch.bool))
+                hist = _pair_hist(levels[a], levels[b], same, base, work)
+                counts.pairs[c][p] += hist
+                if num_tasks == 2:
+                    joint[c] += hist.reshape(base * base, 2).sum(axis=1)
+            if num_tasks > 2:
+                joint[c] += _joint_hist(levels, base)
         for a in range(num_tasks):
             for b in range(a, num_tasks):
-                counts.dots[a, b] += float(torch.dot(values[a].reshape(-1), values[b].reshape(-1)))
+                counts.dots[a, b] += float(torch.dot(values[a], values[b]))
         if progress is not None:
             progress("count", index + 1, len(names))
     return counts
@@ -124,23 +146,32 @@ def _selections_of(
     return [select_ranks(MappingSource({name: v}), counts, rule) for v in values]
 
 
-def _levels(name: str, keys: torch.Tensor, sels: Sequence[Selection]) -> torch.Tensor:
-    """How many of the (nested) masks hold each coordinate."""
-    level = torch.zeros(keys.numel(), dtype=torch.int64)
+def _levels(name: str, keys: torch.Tensor, sels: Sequence[Selection], work: _Work, task: int) -> torch.Tensor:
+    """How many of the (nested) masks hold each coordinate, as uint8."""
+    n = keys.numel()
+    level = work.get(f"level{task}", n, torch.uint8).zero_()
+    mask = work.get("mask", n, torch.bool)
     for sel in sels:
-        level += sel.mask_keys(name, keys)
+        level += sel.mask_keys(name, keys, out=mask)
     return level
 
 
 def _joint_hist(levels: Sequence[torch.Tensor], base: int) -> np.ndarray:
-    index = torch.zeros_like(levels[0])
+    index = torch.zeros(levels[0].shape, dtype=torch.int64)
     for level in levels:  # task 0 is the most significant digit, so a C-order reshape gives axis t = task t
-        index = index * base + level
+        index *= base
+        index += level
     return torch.bincount(index, minlength=base ** len(levels)).numpy()
 
 
-def _pair_hist(a: torch.Tensor, b: torch.Tensor, same_sign: torch.Tensor, base: int) -> np.ndarray:
-    index = (a * base + b) * 2 + same_sign.to(torch.int64)
+def _pair_hist(a: torch.Tensor, b: torch.Tensor, same_sign: torch.Tensor, base: int, work: _Work) -> np.ndarray:
+    """Histogram of (level_a, level_b, same sign) in uint8 arithmetic when it fits (base <= 11)."""
+    dtype = torch.uint8 if base * base * 2 <= 256 else torch.int64
+    index = work.get("pair", a.numel(), dtype)
+    torch.mul(a.to(dtype) if dtype != torch.uint8 else a, base, out=index)
+    index += b
+    index *= 2
+    index += same_sign
     return torch.bincount(index, minlength=base * base * 2).numpy()
 
 
@@ -169,12 +200,23 @@ def pair_counts(hist: np.ndarray, local_k: int, chunk_len: int, a: str, b: str) 
     return PairCounts(a, b, inter, in_a + in_b - inter, same)
 
 
+def selection_thresholds(selections: list[list[dict[int, Selection]]] | None) -> list[dict[int, list[float | None]]]:
+    """thresholds[task][scope][k_index] from selections (empty for the per-tensor scope)."""
+    if selections is None:
+        return []
+    out = []
+    for per_k in selections:
+        scopes = sorted(per_k[0]) if per_k else []
+        out.append({s: [per_k[i][s].threshold for i in range(len(per_k))] for s in scopes})
+    return out
+
+
 def build_results(
     counts: _Counts,
     tasks: Sequence[str],
     percents: Sequence[float],
     group_order: Sequence[str],
-    selections: list[list[dict[int, Selection]]] | None,
+    thresholds: list[dict[int, list[float | None]]],
     scope: str,
 ) -> list[KResult]:
     num_tasks = len(tasks)
@@ -193,11 +235,11 @@ def build_results(
             pair_list = [pair_counts(counts.pairs[c][p], local, len(chunk), tasks[a], tasks[b])
                          for p, (a, b) in enumerate(pairs)]
             active = _active_counts(counts, c, local, len(chunk), tasks)
-            thresholds = {
-                tasks[t]: (selections[t][i][0].threshold if selections is not None and scope == "global" else None)
+            shown = {
+                tasks[t]: (thresholds[t][0][i] if thresholds and scope == "global" else None)
                 for t in range(num_tasks)
             }
-            results.append(KResult(float(percents[i]), active, conflict, union, groups, pair_list, thresholds))
+            results.append(KResult(float(percents[i]), active, conflict, union, groups, pair_list, shown))
     return results
 
 

@@ -25,7 +25,7 @@ def bar(group: GroupCounts, tasks: list[str], width: int = 16) -> Any:
     total = max(group.num_params, 1)
     cells = _apportion([n for n, _ in parts], total, width)
     text = Text()
-    for (n, style), count in zip(parts, cells):
+    for (_, style), count in zip(parts, cells):
         text.append((_BLOCK if style != INACTIVE_STYLE else "░") * count, style=style)
     return text
 
@@ -89,9 +89,8 @@ def pairwise_table(report: AnalysisReport) -> Any:
 
 
 def groups_table(report: AnalysisReport, width: int = 100) -> Any:
-    from rich.table import Table
-
     from rich import box
+    from rich.table import Table
 
     table = Table(title="layer groups: share of each group's coordinates (bar) and the group's own overlap",
                   title_justify="left", box=box.SIMPLE_HEAD, pad_edge=False)

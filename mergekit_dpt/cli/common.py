@@ -53,7 +53,7 @@ def quiet_flag(func: F) -> F:
 @contextmanager
 def progress_bar(description: str, quiet: bool, total: int | None = None) -> Iterator[Callable[..., None]]:
     """A rich progress bar on stderr; yields ``update(done, total=None)`` (a no-op when quiet)."""
-    if quiet or not sys.stderr.isatty() and not _force_progress():
+    if quiet or (not sys.stderr.isatty() and not _force_progress()):
         yield lambda *args, **kwargs: None
         return
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn

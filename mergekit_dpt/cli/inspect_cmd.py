@@ -20,7 +20,7 @@ def describe(path: str, groups: tuple[str, ...] = ()) -> dict[str, Any]:
         meta = ckpt.metadata()
         rules = GroupRules.from_strings(groups) if groups else GroupRules.from_metadata(meta)
         group_of, order = assign_groups([i.name for i in infos], rules)
-        group_rows = {g: {"name": g, "tensors": 0, "num_params": 0} for g in order}
+        group_rows: dict[str, dict[str, Any]] = {g: {"name": g, "tensors": 0, "num_params": 0} for g in order}
         for info in infos:
             row = group_rows[group_of[info.name]]
             row["tensors"] += 1
@@ -56,7 +56,9 @@ def render(info: dict[str, Any], show_tensors: bool) -> None:
     console = stdout_console()
     console.print(f"[bold]{info['path']}[/bold]  ({info['format']}, {len(info['files'])} file(s))")
     dtypes = ", ".join(f"{d}: {n:,}" for d, n in info["dtypes"].items())
-    console.print(f"{info['num_tensors']} tensors, {info['num_params']:,} parameters, {info['bytes']:,} bytes ({dtypes})")
+    console.print(
+        f"{info['num_tensors']} tensors, {info['num_params']:,} parameters, {info['bytes']:,} bytes ({dtypes})"
+    )
     if info["aliases"]:
         console.print("tied: " + ", ".join(f"{a} -> {c}" for a, c in info["aliases"].items()))
     groups = Table(title=f"layer groups ({info['group_source']})", title_justify="left")
@@ -71,7 +73,8 @@ def render(info: dict[str, Any], show_tensors: bool) -> None:
         for col in ("name", "shape", "dtype", "numel", "group"):
             table.add_column(col, justify="right" if col == "numel" else "left")
         for t in info["tensors"]:
-            table.add_row(t["name"], "x".join(map(str, t["shape"])) or "scalar", t["dtype"], f"{t['numel']:,}", t["group"])
+            shape = "x".join(map(str, t["shape"])) or "scalar"
+            table.add_row(t["name"], shape, t["dtype"], f"{t['numel']:,}", t["group"])
         console.print(table)
     if info["provenance"]:
         prov = info["provenance"]

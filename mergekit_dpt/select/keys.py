@@ -45,6 +45,18 @@ def magnitude_keys(values: torch.Tensor, kdtype: torch.dtype, out: torch.Tensor 
     return target
 
 
+def exclude_ineligible(keys: torch.Tensor, eligible: torch.Tensor) -> torch.Tensor:
+    """Set ``keys`` to -1 (in place) where the bool mask ``eligible`` is False; returns ``keys``.
+
+    Bit-identical to ``keys.masked_fill_(~eligible, -1)`` but several times faster on CPU: OR-ing
+    with ``eligible - 1`` (0 where eligible, all ones = -1 where not) is one vectorised integer op.
+    """
+    flat = eligible.reshape(-1)
+    if flat.dtype != torch.bool:
+        flat = flat.bool()
+    return keys.bitwise_or_(flat.view(torch.int8) - 1)
+
+
 def key_to_float(key: int, kdtype: torch.dtype) -> float:
     """The magnitude a key stands for."""
     t = torch.tensor([key], dtype=kdtype)

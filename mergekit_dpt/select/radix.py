@@ -20,7 +20,7 @@ from functools import lru_cache
 
 import torch
 
-from mergekit_dpt.select.keys import key_bits, key_dtype, magnitude_keys
+from mergekit_dpt.select.keys import exclude_ineligible, key_bits, key_dtype, magnitude_keys
 from mergekit_dpt.select.source import Eligibility, TensorSource, eligible_of
 
 RADIX_BITS = 16
@@ -129,7 +129,7 @@ def scope_sizes(
     sizes: dict[int, int] = {}
     for name in source.names():
         mask = eligible_of(eligible, name)
-        n = source.numel(name) if mask is None else int(mask.sum())
+        n = source.numel(name) if mask is None else int(torch.count_nonzero(mask))
         sizes[scope_of[name]] = sizes.get(scope_of[name], 0) + n
     return sizes
 
@@ -185,8 +185,12 @@ def _run_pass(
         keys = _keys_of(source, name, eligible, work)
         if scope in hists:
             hists[scope].add(_top_index(keys, bits, work, offset=eligible is not None))
+        shifted: dict[int, torch.Tensor] = {}  # one shift per prefix length, shared by the queries
         for i, s in wanted:
-            _narrow_tensor(name, keys, s, sub_hists.get(i), bits, work)
+            if s.decided not in shifted:
+                buf = work.get(f"shifted{s.decided}", keys.numel(), work.kdtype)
+                shifted[s.decided] = torch.bitwise_right_shift(keys, bits - s.decided, out=buf)
+            _narrow_tensor(name, keys, shifted[s.decided], s, sub_hists.get(i), bits, work)
     for s in top:
         counts = hists[s.query.scope].flush()
         _descend(s, counts[1:] if eligible is not None else counts[: 1 << RADIX_BITS], RADIX_BITS, bits)
@@ -202,7 +206,7 @@ def _keys_of(source: TensorSource, name: str, eligible: Eligibility, work: _Work
     keys = magnitude_keys(values, work.kdtype, out=work.get("keys", values.numel(), work.kdtype))
     mask = eligible_of(eligible, name)
     if mask is not None:
-        keys.masked_fill_(~mask.reshape(-1), -1)
+        exclude_ineligible(keys, mask)
     return keys
 
 
@@ -218,13 +222,12 @@ def _top_index(keys: torch.Tensor, bits: int, work: _Workspace, offset: bool) ->
 def _narrow_tensor(
     name: str,
     keys: torch.Tensor,
+    shifted: torch.Tensor,
     state: _State,
     hist: _Histogram | None,
     bits: int,
     work: _Workspace,
 ) -> None:
-    shifted = work.get("shifted", keys.numel(), work.kdtype)
-    torch.bitwise_right_shift(keys, bits - state.decided, out=shifted)
     match = work.get("match", keys.numel(), torch.bool)
     torch.eq(shifted, state.prefix, out=match)
     members = keys[match]
@@ -277,3 +280,30 @@ def _finish_gathered(state: _State) -> None:
             per_tensor[name] = equal
     state.answer = RankAnswer(key, state.greater + greater, int((pool == key).sum()), per_tensor)
     state.candidates, state.candidate_names = [], []
+
+
+Histogram = _Histogram  # public name for callers that build their own streaming passes
+
+
+def top_histograms(
+    source: TensorSource, scope_of: Mapping[str, int], work_dtype: torch.dtype | None = None
+) -> tuple[dict[int, torch.Tensor], torch.dtype]:
+    """One pass: per scope, the histogram of the top 16 key bits (65536 bins), and the key dtype."""
+    names = list(source.names())
+    kdtype = work_dtype or key_dtype(source.dtype(n) for n in names)
+    bits = key_bits(kdtype)
+    work = _Workspace(kdtype)
+    hists: dict[int, _Histogram] = {}
+    for name in names:
+        keys = _keys_of(source, name, None, work)
+        hist = hists.setdefault(scope_of[name], _Histogram(1 << RADIX_BITS))
+        hist.add(_top_index(keys, bits, work, offset=False))
+    return {scope: h.flush() for scope, h in hists.items()}, kdtype
+
+
+def locate_rank(counts: torch.Tensor, rank: int) -> tuple[int, int, int]:
+    """``(bucket, keys above it, rank within it)`` of the ``rank``-th largest key of a histogram."""
+    cumulative = torch.cumsum(counts.flip(0), 0)
+    pos = int(torch.searchsorted(cumulative, torch.tensor([rank]), right=False)[0])
+    above = int(cumulative[pos - 1]) if pos > 0 else 0
+    return counts.numel() - 1 - pos, above, rank - above

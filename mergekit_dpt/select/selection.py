@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import torch
 
-from mergekit_dpt.select.keys import key_dtype, key_to_float, magnitude_keys
+from mergekit_dpt.select.keys import exclude_ineligible, key_dtype, key_to_float, magnitude_keys
 from mergekit_dpt.select.radix import RankQuery, find_ranks, scope_sizes
 from mergekit_dpt.select.rules import TieRule, keep_count, requested_rank
 from mergekit_dpt.select.source import Eligibility, TensorSource, as_source, eligible_of
@@ -39,23 +39,28 @@ class Selection:
             return full if eligible is None else full & eligible
         keys = magnitude_keys(values, self.key_dtype)
         if eligible is not None:
-            keys.masked_fill_(~eligible.reshape(-1), -1)
+            exclude_ineligible(keys, eligible)
         return self.mask_keys(name, keys).reshape(values.shape)
 
-    def mask_keys(self, name: str, keys: torch.Tensor) -> torch.Tensor:
-        """The flat mask from precomputed flat keys (excluded coordinates carry key -1)."""
+    def mask_keys(self, name: str, keys: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
+        """The flat mask from precomputed flat keys (excluded coordinates carry key -1).
+
+        ``out``: an optional bool buffer of ``keys.numel()`` elements to write the mask into.
+        """
+        if out is None:
+            out = torch.empty(keys.shape, dtype=torch.bool)
         if self.keep_all or self.threshold_key is None:
-            return keys >= 0 if self.keep_all else torch.zeros(keys.shape, dtype=torch.bool)
+            return torch.ge(keys, 0, out=out) if self.keep_all else out.fill_(False)
         if self.rule is TieRule.STRICT_GT:
-            return keys > self.threshold_key
+            return torch.gt(keys, self.threshold_key, out=out)
         if self.rule is TieRule.EXACT_COUNT:
-            flat = keys > self.threshold_key
+            torch.gt(keys, self.threshold_key, out=out)
             quota = self.tie_quota.get(name, 0)
             if quota:
                 ties = torch.nonzero(keys == self.threshold_key).reshape(-1)[:quota]
-                flat[ties] = True
-            return flat
-        return keys >= self.threshold_key
+                out[ties] = True
+            return out
+        return torch.ge(keys, self.threshold_key, out=out)
 
 
 def _empty(rule: TieRule, n: int, k: int, kdtype: torch.dtype, keep_all: bool) -> Selection:

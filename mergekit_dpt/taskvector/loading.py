@@ -28,6 +28,7 @@ class LoadedVector:
     label: str  # the file, for error messages
     metadata: Mapping[str, str]
     is_task_vector_file: bool
+    reader: Any = None  # the checkpoint (or DictStore) the input was read from; None for TaskVector inputs
 
 
 @dataclass(frozen=True)
@@ -51,7 +52,7 @@ def base_identity(reader: Any) -> dict[str, Any]:
 
 def is_task_vector(metadata: Mapping[str, str]) -> bool:
     record = read_provenance(metadata)
-    return bool(record) and record.get("kind") == TASK_VECTOR_KIND
+    return record is not None and record.get("kind") == TASK_VECTOR_KIND
 
 
 def check_base(record: Mapping[str, Any] | None, base: Any, label: str) -> None:
@@ -96,32 +97,34 @@ def filter_keys(keys: Sequence[str], include: str | None, exclude: str | None) -
 
 
 def load_inputs(
-    inputs: Sequence[PathLike | TaskVector],
+    inputs: Sequence[PathLike | TaskVector | Mapping[str, Any]],
     *,
-    base: PathLike | None = None,
+    base: PathLike | TensorStore | Mapping[str, Any] | None = None,
     names: Sequence[str] | None = None,
     task_vectors: bool = False,
     allow_missing: bool = False,
     include: str | None = None,
     exclude: str | None = None,
 ) -> LoadedInputs:
-    """Resolve every input to a task vector over one common, filtered key set."""
-    from mergekit_dpt.io import open_checkpoint
+    """Resolve every input to a task vector over one common, filtered key set.
 
-    labels = [str(i) if not isinstance(i, TaskVector) else f"<task vector {n}>" for n, i in enumerate(inputs)]
+    Inputs are checkpoint paths, :class:`TaskVector` objects or in-memory state dicts (fine-tuned
+    models, compared against ``base``); ``base`` is a path, a :class:`TensorStore` or a state dict.
+    """
+    labels = [_label(item, n) for n, item in enumerate(inputs)]
     task_names = list(names) if names is not None else default_names(labels)
-    base_reader = open_checkpoint(base) if base is not None else None
+    base_reader = _open(base, "<base>") if base is not None else None
     loaded = []
     for name, item, label in zip(task_names, inputs, labels):
         if isinstance(item, TaskVector):
             loaded.append(LoadedVector(name, item, label, {}, False))
             continue
-        reader = open_checkpoint(item)
-        meta = reader.metadata()
+        reader = _open(item, label)
+        meta = reader.metadata() if hasattr(reader, "metadata") else {}
         if is_task_vector(meta) or (task_vectors and base_reader is None):
-            if base_reader is not None:
+            if base_reader is not None and hasattr(base_reader, "fingerprint"):
                 check_base(read_provenance(meta), base_reader, label)
-            loaded.append(LoadedVector(name, TaskVector.from_store(reader), label, meta, True))
+            loaded.append(LoadedVector(name, TaskVector.from_store(reader), label, meta, True, reader))
         elif base_reader is None:
             raise CheckpointError(
                 f"{label} is not a task vector (it has no mergekit_dpt task-vector metadata). Pass --base BASE "
@@ -129,11 +132,31 @@ def load_inputs(
                 f"if the file holds task vectors written by another tool"
             )
         else:
-            loaded.append(LoadedVector(name, _diff_vector(base_reader, reader), label, meta, False))
+            loaded.append(LoadedVector(name, _diff_vector(base_reader, reader), label, meta, False, reader))
     keys, skipped = _common_keys(loaded, allow_missing)
     keys = filter_keys(keys, include, exclude)
     _check_shapes(loaded, keys)
     return LoadedInputs(loaded, keys, skipped, base_reader)
+
+
+def _label(item: object, index: int) -> str:
+    if isinstance(item, TaskVector):
+        return f"<task vector {index}>"
+    if isinstance(item, Mapping):
+        return f"<state dict {index}>"
+    return str(item)
+
+
+def _open(item: Any, label: str) -> Any:
+    """A reader for a path, a store passed through, or a DictStore over an in-memory state dict."""
+    from mergekit_dpt.io import open_checkpoint
+    from mergekit_dpt.taskvector.stores import DictStore
+
+    if isinstance(item, (str, os.PathLike)):
+        return open_checkpoint(item)
+    if isinstance(item, Mapping):
+        return DictStore(item, label)
+    return item
 
 
 def _diff_vector(base: TensorStore, finetuned: TensorStore) -> TaskVector:
@@ -151,7 +174,8 @@ def _common_keys(loaded: Sequence[LoadedVector], allow_missing: bool) -> tuple[l
     for v in loaded:
         for problem in ("missing_from_finetuned", "not_in_base"):
             if v.vector.info.get(problem) and not allow_missing:
-                what = "lacks tensors of the base" if problem == "missing_from_finetuned" else "has tensors the base lacks"
+                missing_side = problem == "missing_from_finetuned"
+                what = "lacks tensors of the base" if missing_side else "has tensors the base lacks"
                 names = v.vector.info[problem]
                 raise KeyMismatchError(
                     f"{v.label} {what}: {format_names(names)}. Pass --allow-missing to use only the shared tensors.",

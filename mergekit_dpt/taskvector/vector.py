@@ -161,7 +161,7 @@ class TaskVector:
 
     def compute_dtype(self, key: str) -> torch.dtype:
         """float64 if any input of ``key`` is float64, else float32 (reads headers only)."""
-        dtypes = []
+        dtypes: list[torch.dtype] = []
         for _, term in self._terms:
             stores = (term.store,) if isinstance(term, _Stored) else (term.finetuned, term.base)
             dtypes.extend(s.dtype(key) for s in stores)

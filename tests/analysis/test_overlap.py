@@ -110,3 +110,22 @@ def test_cosine_and_sign_agreement() -> None:
     report = analyze([TaskVector.from_dict(a), TaskVector.from_dict({"w": -a["w"]})], k=(100,))
     assert report.cosine[0][1] == pytest.approx(-1.0)
     assert report.results[0].pairs[0].sign_agreement == 0.0
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    st.integers(2, 4),
+    st.integers(0, 10_000),
+    st.sampled_from(["exact_count", "exact_ge", "strict_gt", "ties_reference"]),
+    st.sampled_from(["global", "group"]),
+    st.sampled_from([(1.0, 10.0, 25.0, 50.0), (5.0, 33.3, 100.0), (50.0,)]),
+    st.sampled_from([torch.float32, torch.float64, torch.bfloat16]),
+)
+def test_two_pass_analysis_equals_three_pass(num_tasks, seed, rule, scope, ks, dtype) -> None:
+    gen = torch.Generator().manual_seed(seed)
+    shapes = {"a.0.w": (40, 3), "a.1.w": (77,), "emb": (9,)}
+    vectors = [TaskVector.from_dict({n: (torch.round(torch.randn(s, generator=gen) * 3) / 3).to(dtype)
+                                     for n, s in shapes.items()}) for _ in range(num_tasks)]
+    fused = analyze(vectors, k=ks, rule=rule, scope=scope, method="fused").to_json()
+    three = analyze(vectors, k=ks, rule=rule, scope=scope, method="three_pass").to_json()
+    assert fused == three

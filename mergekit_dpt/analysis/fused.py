@@ -1,0 +1,268 @@
+"""The two-pass analysis: top-bit histograms, then one pass that counts and resolves thresholds.
+
+Pass 1 histograms the top 16 key bits of every task (per scope). For each task and K, the bucket
+holding the threshold follows; every coordinate outside those buckets is classified by a 65536-entry
+lookup table (its *level*: how many of the nested K masks hold it). Pass 2 reads every tensor once,
+histograms the joint levels of all tasks (with a sign bit per pair) and keeps aside the few
+coordinates that sit in a threshold bucket of some task. Those decide the exact thresholds (a sort of
+the bucket's members, ties by position) and are then added to the histograms with their exact levels.
+The result is identical to the three-pass path (exact selection, then counting); it is used when the
+threshold buckets are small, which they are for real task vectors.
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from mergekit_dpt.analysis.overlap import Progress, _Counts, _Work
+from mergekit_dpt.select import TensorSource, TieRule, keep_count
+from mergekit_dpt.select.keys import key_bits, magnitude_keys
+from mergekit_dpt.select.radix import RADIX_BITS, locate_rank, top_histograms
+from mergekit_dpt.select.rules import requested_rank
+
+BUCKET_LIMIT = 1 << 23  # total threshold-bucket population above which the three-pass path is used
+
+
+@dataclass
+class _Plan:
+    """Per task and scope: the lookup table and, per K, what decides its threshold."""
+
+    luts: dict[int, torch.Tensor]  # scope -> uint8 code table (2 * certain level + uncertain bit)
+    buckets: dict[int, list[int | None]]  # scope -> per K: threshold bucket, or None (keep all / none)
+    ranks: dict[int, list[tuple[int, int, int]]]  # scope -> per K: (k, keys above the bucket, rank in bucket)
+    keep_all: dict[int, list[bool]]
+
+
+@dataclass
+class _Aside:
+    """Coordinates in some task's threshold bucket, kept for exact resolution."""
+
+    tensor: list[int] = field(default_factory=list)
+    position: list[torch.Tensor] = field(default_factory=list)
+    keys: list[list[torch.Tensor]] = field(default_factory=list)  # per tensor chunk: per task
+    codes: list[list[torch.Tensor]] = field(default_factory=list)
+    negative: list[list[torch.Tensor]] = field(default_factory=list)
+    group: list[str] = field(default_factory=list)
+
+
+def plan_task(hists: Mapping[int, torch.Tensor], sizes: Mapping[int, int], percents: Sequence[float],
+              rule: TieRule) -> _Plan | None:
+    """Lookup tables of one task; None when its threshold buckets are too full."""
+    luts: dict[int, torch.Tensor] = {}
+    buckets: dict[int, list[int | None]] = {}
+    ranks: dict[int, list[tuple[int, int, int]]] = {}
+    keep_all: dict[int, list[bool]] = {}
+    population = 0
+    for scope, counts in hists.items():
+        codes = torch.zeros(1 << RADIX_BITS, dtype=torch.int16)
+        buckets[scope], ranks[scope], keep_all[scope] = [], [], []
+        for percent in percents:
+            k = keep_count(sizes[scope], percent)
+            rank = requested_rank(k, sizes[scope], rule)
+            everything = rank is None and rule is TieRule.TIES_REFERENCE and k >= sizes[scope] > 0
+            keep_all[scope].append(everything)
+            if rank is None:
+                buckets[scope].append(None)
+                ranks[scope].append((k, 0, 0))
+                codes += 2 if everything else 0
+                continue
+            bucket, above, within = locate_rank(counts, rank)
+            population += int(counts[bucket])
+            buckets[scope].append(bucket)
+            ranks[scope].append((k, above, within))
+            codes[bucket + 1 :] += 2  # certainly in this K's mask
+            codes[bucket] |= 1  # in its threshold bucket: decided later
+        luts[scope] = codes.to(torch.uint8)
+    if population > BUCKET_LIMIT:
+        return None
+    return _Plan(luts, buckets, ranks, keep_all)
+
+
+def fused_counts(
+    sources: Sequence[TensorSource],
+    names: Sequence[str],
+    group_of: Mapping[str, str],
+    scope_of: Mapping[str, int],
+    sizes: Mapping[int, int],
+    percents: Sequence[float],
+    rule: TieRule,
+    progress: Progress | None = None,
+) -> tuple[_Counts, list[dict[int, list[float | None]]]] | None:
+    """Counts and exact thresholds (per task: scope -> per K) in two passes, or None to fall back."""
+    num_tasks, num_k = len(sources), len(percents)
+    code_base = 2 * num_k + 2
+    if code_base ** max(num_tasks, 2) * 2 > 1 << 22:
+        return None
+    plans, kdtypes = [], []
+    for src in sources:
+        hists, kdtype = top_histograms(src, scope_of)
+        plan = plan_task(hists, sizes, percents, rule)
+        if plan is None:
+            return None
+        plans.append(plan)
+        kdtypes.append(kdtype)
+    kdtype = torch.int64 if torch.int64 in kdtypes else torch.int32
+    counts, aside = _count_pass(sources, names, group_of, scope_of, plans, kdtype, num_k, progress)
+    thresholds = _resolve(counts, aside, plans, names, scope_of, percents, kdtype, rule)
+    return counts, thresholds
+
+
+def _count_pass(sources: Sequence[TensorSource], names: Sequence[str], group_of: Mapping[str, str],
+                scope_of: Mapping[str, int], plans: Sequence[_Plan], kdtype: torch.dtype, num_k: int,
+                progress: Progress | None) -> tuple[_Counts, _Aside]:
+    num_tasks = len(sources)
+    code_base = 2 * num_k + 2
+    pairs = list(itertools.combinations(range(num_tasks), 2))
+    counts = _Counts({}, [np.zeros((len(pairs), code_base * code_base * 2), np.int64)], {},
+                     np.zeros((num_tasks, num_tasks)))
+    aside, work = _Aside(), _Work()
+    shift = key_bits(kdtype) - RADIX_BITS
+    for index, name in enumerate(names):
+        values = [src.values(name).reshape(-1) for src in sources]
+        n, scope, group = values[0].numel(), scope_of[name], group_of[name]
+        keys = [magnitude_keys(v, kdtype, out=work.get(f"keys{t}", n, kdtype)) for t, v in enumerate(values)]
+        codes = []
+        for t in range(num_tasks):
+            top = torch.bitwise_right_shift(keys[t], shift, out=work.get("top", n, kdtype))
+            codes.append(torch.index_select(plans[t].luts[scope], 0, top, out=work.get(f"code{t}", n, torch.uint8)))
+        negative = [torch.lt(v, 0, out=work.get(f"neg{t}", n, torch.bool)) for t, v in enumerate(values)]
+        counts.sizes[group] = counts.sizes.get(group, 0) + n
+        joint = counts.joint.setdefault(group, [np.zeros(code_base**num_tasks, np.int64)])
+        for p, (a, b) in enumerate(pairs):
+            same = torch.eq(negative[a], negative[b], out=work.get("same", n, torch.bool))
+            hist = _code_pair_hist(codes[a], codes[b], same, code_base, work)
+            counts.pairs[0][p] += hist
+            if num_tasks == 2:
+                joint[0] += hist.reshape(code_base * code_base, 2).sum(axis=1)
+        if num_tasks > 2:
+            joint[0] += _code_joint_hist(codes, code_base)
+        _set_aside(aside, index, name, group, codes, keys, negative, work)
+        for a in range(num_tasks):
+            for b in range(a, num_tasks):
+                counts.dots[a, b] += float(torch.dot(values[a], values[b]))
+        if progress is not None:
+            progress("count", index + 1, len(names))
+    return counts, aside
+
+
+def _code_pair_hist(a: torch.Tensor, b: torch.Tensor, same: torch.Tensor, base: int, work: _Work) -> np.ndarray:
+    dtype = torch.uint8 if base * base * 2 <= 256 else torch.int64
+    index = work.get("pair", a.numel(), dtype)
+    torch.mul(a if dtype == torch.uint8 else a.to(dtype), base, out=index)
+    index += b
+    index *= 2
+    index += same
+    return torch.bincount(index, minlength=base * base * 2).numpy()
+
+
+def _code_joint_hist(codes: Sequence[torch.Tensor], base: int) -> np.ndarray:
+    index = torch.zeros(codes[0].shape, dtype=torch.int64)
+    for code in codes:
+        index *= base
+        index += code
+    return torch.bincount(index, minlength=base ** len(codes)).numpy()
+
+
+def _set_aside(aside: _Aside, index: int, name: str, group: str, codes: Sequence[torch.Tensor],
+               keys: Sequence[torch.Tensor], negative: Sequence[torch.Tensor], work: _Work) -> None:
+    flag = work.get("flag", codes[0].numel(), torch.uint8)
+    torch.bitwise_and(codes[0], 1, out=flag)
+    for code in codes[1:]:
+        flag |= code
+    flag &= 1
+    where = torch.nonzero(flag).reshape(-1)
+    if where.numel() == 0:
+        return
+    aside.tensor.append(index)
+    aside.position.append(where)
+    aside.keys.append([k[where] for k in keys])
+    aside.codes.append([c[where] for c in codes])
+    aside.negative.append([g[where] for g in negative])
+    aside.group.append(group)
+
+
+def _resolve(counts: _Counts, aside: _Aside, plans: Sequence[_Plan], names: Sequence[str],
+             scope_of: Mapping[str, int], percents: Sequence[float], kdtype: torch.dtype,
+             rule: TieRule) -> list[dict[int, list[float | None]]]:
+    """Exact thresholds from the set-aside coordinates; fold them into level histograms."""
+    from mergekit_dpt.select.keys import key_to_float
+
+    num_tasks, num_k = len(plans), len(percents)
+    shift = key_bits(kdtype) - RADIX_BITS
+    scopes = [scope_of[names[i]] for i in aside.tensor]
+    # start from the certain part of each code (K masks decided by the lookup table, keep-all K included)
+    levels = [[(aside.codes[c][t] >> 1).to(torch.int64) for c in range(len(aside.position))]
+              for t in range(num_tasks)]
+    thresholds: list[dict[int, list[float | None]]] = []
+    for t, plan in enumerate(plans):
+        per_scope: dict[int, list[float | None]] = {}
+        for scope in plan.buckets:
+            chunks = [c for c, s in enumerate(scopes) if s == scope]
+            per_scope[scope] = []
+            for i in range(num_k):
+                bucket = plan.buckets[scope][i]
+                if bucket is None:
+                    per_scope[scope].append(None)
+                    continue
+                key = _decide(aside, chunks, t, bucket, shift, plan.ranks[scope][i], rule, levels[t])
+                per_scope[scope].append(key_to_float(key, kdtype))
+        thresholds.append(per_scope)
+    _fold(counts, aside, levels, plans, num_k)
+    return thresholds
+
+
+def _decide(aside: _Aside, chunks: Sequence[int], task: int, bucket: int, shift: int,
+            rank: tuple[int, int, int], rule: TieRule, levels: list[torch.Tensor]) -> int:
+    """The exact threshold key of one (task, K); adds 1 to ``levels`` of every member it keeps."""
+    k, above, within = rank
+    members = [(c, torch.nonzero((aside.keys[c][task] >> shift) == bucket).reshape(-1)) for c in chunks]
+    pool = torch.cat([aside.keys[c][task][m] for c, m in members])
+    key = int(torch.topk(pool, within).values[-1])
+    greater_in_bucket = int((pool > key).sum())
+    ties_left = k - above - greater_in_bucket
+    for c, m in members:  # chunks are in tensor order and positions ascend: ties go by position
+        member_keys = aside.keys[c][task][m]
+        keep = member_keys >= key if rule in (TieRule.EXACT_GE, TieRule.TIES_REFERENCE) else member_keys > key
+        if rule is TieRule.EXACT_COUNT and ties_left > 0:
+            ties = torch.nonzero(member_keys == key).reshape(-1)[:ties_left]
+            keep[ties] = True
+            ties_left -= ties.numel()
+        levels[c][m[keep]] += 1
+    return key
+
+
+def _fold(counts: _Counts, aside: _Aside, levels: list[list[torch.Tensor]], plans: Sequence[_Plan],
+          num_k: int) -> None:
+    """Turn code histograms into level histograms and add the set-aside coordinates exactly."""
+    num_tasks = len(plans)
+    code_base, base = 2 * num_k + 2, num_k + 1
+    certain_code = np.arange(0, code_base, 2)  # code 2 * level (no uncertain bit) -> level
+    pairs = list(itertools.combinations(range(num_tasks), 2))
+    for c in range(len(aside.group)):
+        # with three or more tasks a set-aside coordinate may be certain for a pair: take it out of that
+        # pair's code histogram (it is added back exactly below)
+        for p, (a, b) in enumerate(pairs):
+            same = (aside.negative[c][a] == aside.negative[c][b]).to(torch.int64)
+            index = (aside.codes[c][a].to(torch.int64) * code_base + aside.codes[c][b]) * 2 + same
+            counts.pairs[0][p] -= torch.bincount(index, minlength=code_base * code_base * 2).numpy()
+    for group, (hist,) in list(counts.joint.items()):
+        grid = hist.reshape((code_base,) * num_tasks)
+        counts.joint[group] = [grid[np.ix_(*[certain_code] * num_tasks)].reshape(-1).copy()]
+    pair_grid = counts.pairs[0].reshape(len(pairs), code_base, code_base, 2)
+    counts.pairs[0] = pair_grid[:, certain_code][:, :, certain_code].reshape(len(pairs), -1).copy()
+    for c, group in enumerate(aside.group):
+        # a set-aside coordinate may be certain for some tasks: take their level from the code
+        lv = [levels[t][c] for t in range(num_tasks)]
+        index = torch.zeros_like(lv[0])
+        for level in lv:
+            index = index * base + level
+        counts.joint[group][0] += torch.bincount(index, minlength=base**num_tasks).numpy()
+        for p, (a, b) in enumerate(pairs):
+            same = (aside.negative[c][a] == aside.negative[c][b]).to(torch.int64)
+            pair_index = (lv[a] * base + lv[b]) * 2 + same
+            counts.pairs[0][p] += torch.bincount(pair_index, minlength=base * base * 2).numpy()

@@ -1,0 +1,360 @@
+"""Streaming, atomic safetensors output: :class:`CheckpointWriter` and :func:`save_file`.
+
+Every tensor's name, dtype and shape is known before the first byte is written, so the whole layout
+is planned up front (shards, offsets, a generously reserved header); tensors are then written at
+their offsets with ``os.pwrite`` in any order, one in memory at a time, and the header goes into its
+reserved room at commit. Output goes to temp names and is renamed into place only when complete.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
+from types import TracebackType
+
+import torch
+
+from mergekit_dpt.errors import OutputError, ParameterError, format_names
+from mergekit_dpt.io import atomic
+from mergekit_dpt.io.info import TensorInfo
+from mergekit_dpt.io.locate import SAFE_INDEX
+from mergekit_dpt.io.plan import assign_shards, data_layout, reserve_size, shard_names
+from mergekit_dpt.io.rawio import byte_view, copy_range, require_little_endian, write_all
+from mergekit_dpt.io.safetensors_format import encode_header, pack_header
+from mergekit_dpt.io.sizes import format_size, parse_size
+
+_CREATE = os.O_RDWR | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0)
+
+
+class _Shard:
+    """One safetensors file being written at planned offsets (the header is written last)."""
+
+    def __init__(self, path: Path, infos: Sequence[TensorInfo], metadata: Mapping[str, str]) -> None:
+        self.path = path
+        self.entries = data_layout(infos)
+        self.data_len = sum(info.nbytes for info in infos)
+        self.reserved = reserve_size(len(encode_header(self.entries, metadata)))
+        self.fd = _create(path, self.data_start + self.data_len)
+
+    @property
+    def data_start(self) -> int:
+        return 8 + self.reserved
+
+    def write(self, name: str, data: memoryview) -> None:
+        write_all(self.fd, data, self.data_start + self.entries[name].begin)
+
+    def finish(self, metadata: Mapping[str, str]) -> None:
+        """Write the header (moving the data if it outgrew its room), fsync and close."""
+        header = encode_header(self.entries, metadata)
+        if len(header) > self.reserved:
+            self._relocate(len(header))
+        write_all(self.fd, memoryview(pack_header(header, self.reserved)), 0)
+        os.fsync(self.fd)
+        self.close()
+
+    def _relocate(self, json_length: int) -> None:
+        """Copy the data into a fresh file with a larger header room (slow, but always correct)."""
+        reserved = reserve_size(json_length)
+        new_path = atomic.temp_sibling(self.path)
+        new_fd = _create(new_path, 8 + reserved + self.data_len)
+        try:
+            copy_range(self.fd, new_fd, self.data_len, self.data_start, 8 + reserved)
+            os.replace(new_path, self.path)
+        except BaseException:
+            os.close(new_fd)
+            atomic.discard(new_path)
+            raise
+        os.close(self.fd)
+        self.fd, self.reserved = new_fd, reserved
+
+    def close(self) -> None:
+        if self.fd >= 0:
+            os.close(self.fd)
+            self.fd = -1
+
+
+def _create(path: Path, size: int) -> int:
+    fd = os.open(path, _CREATE, 0o666)
+    try:
+        os.ftruncate(fd, size)
+    except BaseException:
+        os.close(fd)
+        raise
+    return fd
+
+
+class CheckpointWriter:
+    """Write the tensors described by ``specs`` to ``path`` as safetensors, atomically.
+
+    ``path`` ending in ``.safetensors`` gives one file (refused if ``max_shard_size`` would need
+    shards); any other path gives a Hugging Face folder: ``model.safetensors``, or
+    ``model-0000i-of-0000N.safetensors`` + ``model.safetensors.index.json``, plus ``copy_files``.
+    Every shard carries ``metadata``. Use it as a context manager: leaving the block normally
+    commits (every spec must have been written), any exception - KeyboardInterrupt included -
+    aborts and removes every temp file, leaving an old target untouched. A target that is, lies in,
+    or (for a folder) contains a ``protect`` path is refused before anything is written.
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike[str],
+        specs: Sequence[TensorInfo],
+        metadata: Mapping[str, str] | None = None,
+        *,
+        max_shard_size: int | str | None = None,
+        protect: Iterable[str | os.PathLike[str]] = (),
+        copy_files: Iterable[str | os.PathLike[str]] = (),
+    ) -> None:
+        require_little_endian(OutputError)
+        self.path = Path(os.fspath(path))
+        self._folder = not self.path.name.lower().endswith(".safetensors")
+        self._specs = _check_specs(specs, self.path)
+        self._metadata = _check_metadata(metadata or {})
+        limit = None if max_shard_size is None else parse_size(max_shard_size)
+        self._groups = assign_shards(list(self._specs.values()), limit)
+        self._copy = _check_copy_files(copy_files, self._folder, self.path)
+        self._protect = tuple(protect)
+        total = sum(i.nbytes for i in self._specs.values())
+        if not self._folder and limit is not None and total > limit:
+            raise OutputError(
+                f"cannot write {self.path} as one file: its {format_size(total)} exceed max_shard_size "
+                f"{format_size(limit or 0)}; pass a folder path (not ending in .safetensors) to write shards"
+            )
+        self._check_target()
+        self._state = "new"
+        self._temp: Path | None = None
+        self._created: list[Path] = []
+        self._shards: list[_Shard] = []
+        self._shard_of: dict[str, _Shard] = {}
+        self._written: set[str] = set()
+        self.files: list[Path] = []  # the final paths, filled in by a successful commit
+
+    def _check_target(self) -> None:
+        atomic.check_protected(self.path, self._protect, folder=self._folder)
+        atomic.check_replaceable(self.path, folder=self._folder, allowed_names=[p.name for p in self._copy])
+
+    def __enter__(self) -> CheckpointWriter:
+        self._open()
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        if exc_type is None:
+            self.commit()
+        else:
+            self.abort()
+
+    def _open(self) -> None:
+        if self._state != "new":
+            raise OutputError(f"the writer for {self.path} was already used; create a new one")
+        self._state = "open"
+        try:
+            self._created = atomic.make_parents(self.path.parent)
+            self._temp = atomic.temp_sibling(self.path)
+            if self._folder:
+                self._temp.mkdir()
+                paths = [self._temp / name for name in shard_names(len(self._groups))]
+            else:
+                paths = [self._temp]
+            for shard_path, infos in zip(paths, self._groups):
+                shard = _Shard(shard_path, infos, self._metadata)
+                self._shards.append(shard)
+                self._shard_of.update(dict.fromkeys((i.name for i in infos), shard))
+        except BaseException as exc:
+            self.abort()
+            if isinstance(exc, OSError) and not isinstance(exc, OutputError):
+                raise OutputError(f"cannot create {self.path}: {exc}") from exc
+            raise
+
+    def write(self, name: str, tensor: torch.Tensor) -> None:
+        """Write one tensor; its dtype and shape must match its spec. Any order; each name once."""
+        self._require_open()
+        info = self._specs.get(name)
+        if info is None:
+            raise ParameterError(f"{self.path}: tensor {name!r} is not among the writer's specs")
+        if name in self._written:
+            raise ParameterError(f"{self.path}: tensor {name!r} was already written")
+        if isinstance(tensor, torch.Tensor) and (tensor.dtype != info.dtype or tuple(tensor.shape) != info.shape):
+            raise ParameterError(
+                f"{self.path}: tensor {name!r} has dtype {tensor.dtype} and shape {list(tensor.shape)}, "
+                f"but its spec says {info.dtype} and {list(info.shape)}"
+            )
+        data = cpu_contiguous(tensor, name)
+        try:
+            self._shard_of[name].write(name, byte_view(data))
+        except OSError as exc:
+            raise _write_error(self.path, exc, f" (tensor {name!r})") from exc
+        self._written.add(name)
+
+    def update_metadata(self, metadata: Mapping[str, str]) -> None:
+        """Add or replace metadata entries; allowed until commit."""
+        if self._state not in ("new", "open"):
+            raise OutputError(f"the writer for {self.path} is {self._state}; metadata can no longer change")
+        self._metadata.update(_check_metadata(metadata))
+
+    def commit(self) -> list[Path]:
+        """Finish every file, fsync, rename into place; returns the final paths. Aborts on failure."""
+        self._require_open()
+        missing = [name for name in self._specs if name not in self._written]
+        try:
+            if missing:
+                raise OutputError(
+                    f"{self.path} was not written: {len(missing)} tensor(s) were never written: {format_names(missing)}"
+                )
+            for shard in self._shards:
+                shard.finish(self._metadata)
+            self._check_target()  # the target may have changed while we wrote
+            self.files = self._publish()
+        except BaseException as exc:
+            self.abort()
+            if isinstance(exc, OSError) and not isinstance(exc, OutputError):
+                raise _write_error(self.path, exc) from exc
+            raise
+        self._state = "committed"
+        return self.files
+
+    def _publish(self) -> list[Path]:
+        if self._temp is None:  # pragma: no cover - _open always sets it
+            raise OutputError(f"the writer for {self.path} was never opened")
+        if not self._folder:
+            atomic.publish_file(self._temp, self.path)
+            return [self.path]
+        names = [s.path.name for s in self._shards]
+        if len(names) > 1:
+            _write_durable(self._temp / SAFE_INDEX, _index_json(self._shards))
+            names.append(SAFE_INDEX)
+        for source in self._copy:
+            _copy_durable(source, self._temp / source.name)
+            names.append(source.name)
+        atomic.fsync_dir(self._temp)
+        atomic.publish_folder(self._temp, self.path)
+        return [self.path / name for name in names]
+
+    def abort(self) -> None:
+        """Close and remove every temp file; nothing appears at the target. Safe to call twice."""
+        for shard in self._shards:
+            shard.close()
+        if self._temp is not None:
+            atomic.discard(self._temp)
+        atomic.remove_empty_dirs(self._created)
+        self._created = []
+        self._state = "aborted"
+
+    def _require_open(self) -> None:
+        if self._state != "open":
+            hint = "use `with CheckpointWriter(...) as writer:`" if self._state == "new" else "create a new one"
+            raise OutputError(f"the writer for {self.path} is {self._state}; {hint}")
+
+
+def _write_error(path: Path, exc: OSError, where: str = "") -> OutputError:
+    reason = exc.strerror or str(exc)
+    return OutputError(f"cannot write {path}{where}: {reason}; nothing was written (free space or choose another path)")
+
+
+def _check_specs(specs: Sequence[TensorInfo], path: Path) -> dict[str, TensorInfo]:
+    result: dict[str, TensorInfo] = {}
+    for spec in specs:
+        if not isinstance(spec, TensorInfo):
+            raise ParameterError(f"{path}: writer specs must be TensorInfo, got {type(spec).__name__}")
+        if spec.name in result:
+            raise ParameterError(f"{path}: tensor {spec.name!r} appears twice in the writer's specs")
+        if not isinstance(spec.name, str) or not spec.name or spec.name == "__metadata__":
+            raise ParameterError(f"{path}: invalid tensor name {spec.name!r}")
+        result[spec.name] = spec
+    if not result:
+        raise OutputError(f"refusing to write {path}: there are no tensors to write")
+    return dict(sorted(result.items()))
+
+
+def _check_metadata(metadata: Mapping[str, str]) -> dict[str, str]:
+    if not isinstance(metadata, Mapping) or not all(
+        isinstance(k, str) and isinstance(v, str) for k, v in metadata.items()
+    ):
+        raise ParameterError("safetensors metadata must map strings to strings; json.dumps other values")
+    return dict(metadata)
+
+
+def _check_copy_files(copy_files: Iterable[str | os.PathLike[str]], folder: bool, path: Path) -> list[Path]:
+    sources = [Path(os.fspath(p)) for p in copy_files]
+    if sources and not folder:
+        raise OutputError(f"cannot copy files next to the single file {path}; give a folder path instead")
+    names = [p.name for p in sources]
+    problems = {
+        "missing": [str(p) for p in sources if not p.is_file()],
+        "duplicate names": sorted({n for n in names if names.count(n) > 1}),
+        "names of checkpoint files": sorted(n for n in names if n.endswith((".safetensors", ".index.json"))),
+    }
+    found = [f"{what}: {format_names(items)}" for what, items in problems.items() if items]
+    if found:
+        raise OutputError(f"cannot copy files into {path} ({'; '.join(found)})")
+    return sources
+
+
+def _index_json(shards: Sequence[_Shard]) -> bytes:
+    weight_map = {name: s.path.name for s in shards for name in s.entries}
+    document = {
+        "metadata": {"total_size": sum(s.data_len for s in shards)},
+        "weight_map": dict(sorted(weight_map.items())),
+    }
+    return (json.dumps(document, indent=2) + "\n").encode("utf-8")
+
+
+def _write_durable(path: Path, data: bytes) -> None:
+    with open(path, "xb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def _copy_durable(source: Path, target: Path) -> None:
+    shutil.copyfile(source, target)
+    with open(target, "rb+") as f:
+        os.fsync(f.fileno())
+
+
+def cpu_contiguous(tensor: object, name: str) -> torch.Tensor:
+    """``tensor`` detached, on the CPU and contiguous, or a ParameterError saying what to do."""
+    if not isinstance(tensor, torch.Tensor):
+        raise ParameterError(f"{name!r} is a {type(tensor).__name__}, not a torch.Tensor; use torch.as_tensor")
+    if tensor.layout != torch.strided:
+        raise ParameterError(f"tensor {name!r} is sparse; call .to_dense() first")
+    if tensor.is_quantized:
+        raise ParameterError(f"tensor {name!r} is quantized; call .dequantize() first")
+    if tensor.device.type == "meta":
+        raise ParameterError(f"tensor {name!r} is on the meta device and holds no data")
+    return tensor.detach().to("cpu").contiguous()
+
+
+def save_file(
+    tensors: Mapping[str, torch.Tensor],
+    path: str | os.PathLike[str],
+    metadata: Mapping[str, str] | None = None,
+    *,
+    max_shard_size: int | str | None = None,
+    protect: Iterable[str | os.PathLike[str]] = (),
+    copy_files: Iterable[str | os.PathLike[str]] = (),
+) -> list[Path]:
+    """Write an in-memory ``{name: tensor}`` dict as safetensors (see :class:`CheckpointWriter`).
+
+    The caller's dict and tensors are never modified; tensors are moved to the CPU and made
+    contiguous one at a time. Tensors sharing memory are written as independent copies. Returns
+    the paths written.
+    """
+    if not isinstance(tensors, Mapping):
+        raise ParameterError(f"save_file needs a mapping of name -> tensor, got {type(tensors).__name__}")
+    specs = []
+    for name, tensor in tensors.items():
+        if not isinstance(tensor, torch.Tensor):
+            raise ParameterError(f"{name!r} is a {type(tensor).__name__}, not a torch.Tensor; use torch.as_tensor")
+        specs.append(TensorInfo.of(name, tensor))
+    writer = CheckpointWriter(
+        path, specs, metadata, max_shard_size=max_shard_size, protect=protect, copy_files=copy_files
+    )
+    with writer:
+        for name in sorted(tensors):
+            writer.write(name, tensors[name])
+    return writer.files
