@@ -1,0 +1,156 @@
+"""``dptmerge merge``: merge checkpoints with a registered method, streamed tensor by tensor."""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from typing import Any
+
+import click
+
+from mergekit_dpt.cli.common import echo_json, include_exclude, quiet_flag, stderr_console
+
+DTYPE_CHOICES = ["same", "float32", "bfloat16", "float16"]
+
+
+def _pairs(values: tuple[str, ...], option: str, what: str) -> dict[str, str]:
+    out: dict[str, str] = {}
+    for item in values:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip() or not value.strip():
+            raise click.BadParameter(f"expected {what}, got {item!r}", param_hint=option)
+        if key.strip() in out:
+            raise click.BadParameter(f"{key.strip()!r} is given twice", param_hint=option)
+        out[key.strip()] = value.strip()
+    return out
+
+
+@contextmanager
+def _progress(quiet: bool) -> Iterator[Callable[[Any], None] | None]:
+    """A rich progress bar on stderr (tensors, bytes/s, ETA), or None when quiet / not a terminal."""
+    import os
+
+    if quiet or (not sys.stderr.isatty() and os.environ.get("DPTMERGE_PROGRESS") != "1"):
+        yield None
+        return
+    from rich.progress import BarColumn, DownloadColumn, Progress, TextColumn, TimeRemainingColumn, TransferSpeedColumn
+
+    columns = (TextColumn("[bold]{task.description}"), BarColumn(), DownloadColumn(), TransferSpeedColumn(),
+               TimeRemainingColumn())
+    with Progress(*columns, console=stderr_console(), transient=True) as bar:
+        tasks: dict[str, Any] = {}
+
+        def update(event: Any) -> None:
+            if event.stage not in tasks:
+                tasks[event.stage] = bar.add_task(event.stage, total=event.total)
+            description = f"{event.stage} {event.tensors}/{event.tensors_total} tensors"
+            bar.update(tasks[event.stage], completed=event.done, total=event.total, description=description)
+
+        yield update
+
+
+@click.command("merge")
+@click.argument("inputs", nargs=-1, type=click.Path(dir_okay=True))
+@click.option("-m", "--method", metavar="NAME", help="Merge method (see 'dptmerge methods list').")
+@click.option("--base", type=click.Path(dir_okay=True), help="The pretrained checkpoint theta_0 (file or HF folder).")
+@click.option("-o", "--output", type=click.Path(dir_okay=True),
+              help="Output: a .safetensors file, or a folder (HF layout, sharded, with the base's config files).")
+@click.option("--recipe", type=click.Path(dir_okay=False), help="A TOML recipe, or a mergekit-style YAML config.")
+@click.option("--k", "k", metavar="PERCENT", help="Mask ratio K of top-K methods, in (0, 100] (or one per input).")
+@click.option("--lambda", "lam", type=float, metavar="FLOAT", help="Scaling coefficient lambda.")
+@click.option("--weights", metavar="W1,W2,...", help="One weight per input (default 1 each).")
+@click.option("-p", "--param", "params", multiple=True, metavar="KEY=VALUE",
+              help="Any other method parameter (validated; see 'dptmerge methods show NAME'). Repeatable.")
+@click.option("--mask", "masks", multiple=True, metavar="TASK=FILE",
+              help="Restrict a task vector to a DPT mask file (TASK: name, input path or 1-based index).")
+@click.option("--names", metavar="A,B,...", help="Task names (default: the input file stems).")
+@click.option("--task-vectors", is_flag=True, help="Treat inputs without mergekit_dpt metadata as task vectors.")
+@click.option("--seed", type=click.IntRange(min=0), help="Seed of random methods (DARE, DELLA).  [default: 0]")
+@click.option("--dtype", type=click.Choice(DTYPE_CHOICES), help="Output dtype of floating tensors.  [default: same]")
+@click.option("--max-shard-size", metavar="SIZE", help="Shard size of folder outputs, e.g. 2GB (default 5GB).")
+@include_exclude
+@click.option("--allow-missing", is_flag=True,
+              help="Copy tensors that not every input holds from the base (recorded in the output metadata).")
+@click.option("--threads", type=click.IntRange(min=1), default=1, show_default=True,
+              help="torch threads. The work is chunked and memory-bound; one thread avoids oversubscription.")
+@quiet_flag
+@click.option("--json", "as_json", is_flag=True, help="Print a JSON summary on stdout.")
+def merge(inputs: tuple[str, ...], method: str | None, base: str | None, output: str | None, recipe: str | None,
+          k: str | None, lam: float | None, weights: str | None, params: tuple[str, ...], masks: tuple[str, ...],
+          names: str | None, task_vectors: bool, seed: int | None, dtype: str | None, max_shard_size: str | None,
+          include: str | None, exclude: str | None, allow_missing: bool, threads: int, quiet: bool,
+          as_json: bool) -> None:
+    """Merge INPUTS (fine-tuned checkpoints or task vectors) onto --base with --method.
+
+    \b
+    Examples:
+      dptmerge merge --method sparse --k 1 --base base.safetensors plan.safetensors pred.safetensors -o m.safetensors
+      dptmerge merge --method ties --k 20 -p scope=tensor --base base/ ft1/ ft2/ -o merged/
+      dptmerge merge --recipe mergekit.yml -o merged/
+
+    Every option is validated before a file is read. The output is written atomically and carries
+    the method, parameters, seed and inputs in its metadata.
+    """
+    import torch
+
+    torch.set_num_threads(threads)
+    raw: dict[str, Any] = dict(_pairs(params, "-p/--param", "KEY=VALUE"))
+    for flag, key, value in (("--k", "k", k), ("--lambda", "lambda", lam)):
+        if value is not None:
+            if key in raw:
+                raise click.BadParameter(f"give {key} either as {flag} or as -p {key}=...", param_hint=flag)
+            raw[key] = value
+    mask_map = _pairs(masks, "--mask", "TASK=FILE")
+    if recipe is not None:
+        if inputs or method or base:
+            raise click.UsageError("--recipe gives the method, the base and the inputs; do not repeat them")
+        job = _from_recipe(recipe, raw, output, dtype, seed, max_shard_size, mask_map, weights, names)
+    else:
+        if not method or not inputs:
+            raise click.UsageError("give --method and at least one input (or --recipe FILE)")
+        job = {"method": method, "base": base, "inputs": list(inputs), "params": raw, "weights": weights,
+               "names": names.split(",") if names else None, "masks": mask_map, "output": output,
+               "seed": seed or 0, "dtype": dtype or "same", "max_shard_size": max_shard_size}
+    if not job["output"]:
+        raise click.UsageError("give the output path with -o/--output")
+    _run(job, task_vectors or job.pop("task_vectors", False), include or job.pop("include", None),
+         exclude or job.pop("exclude", None), allow_missing or job.pop("allow_missing", False), quiet, as_json)
+
+
+def _from_recipe(path: str, raw: dict[str, Any], output: str | None, dtype: str | None, seed: int | None,
+                 max_shard_size: str | None, masks: dict[str, str], weights: str | None,
+                 names: str | None) -> dict[str, Any]:
+    from mergekit_dpt.merge.recipes import load_recipe
+
+    r = load_recipe(path)
+    opts = r.options
+    return {
+        "method": r.method, "base": r.base, "inputs": r.inputs, "params": {**r.params, **raw},
+        "weights": weights if weights is not None else r.weights,
+        "names": names.split(",") if names else r.names, "masks": {**r.masks, **masks},
+        "output": output or opts.get("output"), "seed": seed if seed is not None else opts.get("seed", 0),
+        "dtype": dtype or opts.get("dtype", "same"), "max_shard_size": max_shard_size or opts.get("max_shard_size"),
+        "include": opts.get("include"), "exclude": opts.get("exclude"),
+        "allow_missing": bool(opts.get("allow_missing", False)), "task_vectors": bool(opts.get("task_vectors", False)),
+    }
+
+
+def _run(job: dict[str, Any], task_vectors: bool, include: str | None, exclude: str | None, allow_missing: bool,
+         quiet: bool, as_json: bool) -> None:
+    from mergekit_dpt.merge.api import merge as run_merge
+
+    result = run_merge(job["method"], job["base"], job["inputs"], names=job["names"], weights=job["weights"],
+                       masks=job["masks"], seed=job["seed"], dtype=job["dtype"], task_vectors=task_vectors,
+                       allow_missing=allow_missing, include=include, exclude=exclude, **job["params"])
+    with _progress(quiet or as_json) as progress:
+        summary = result.save(job["output"], max_shard_size=job["max_shard_size"], progress=progress)
+    if as_json:
+        echo_json(summary.to_json())
+        return
+    click.echo(f"merged {summary.tensors_merged} tensors ({summary.num_params:,} parameters) with "
+               f"{summary.method} into {summary.output[0] if len(summary.output) == 1 else job['output']} "
+               f"in {summary.seconds:.2f} s")
+    if summary.skipped:
+        stderr_console().print(f"[yellow]copied {len(summary.skipped)} tensor(s) that not every input holds from "
+                               f"the base (--allow-missing): {', '.join(summary.skipped[:8])}[/yellow]")

@@ -1,0 +1,261 @@
+"""The Python face of ``dptmerge merge``: :func:`merge`, :func:`write_merge`, :class:`MergeResult`.
+
+::
+
+    from mergekit_dpt.merge import merge, write_merge
+
+    result = merge("sparse", "base.safetensors", ["plan.safetensors", "pred.safetensors"], k=1)
+    result["layers.0.attn.weight"]          # computed on demand (global statistics once, lazily)
+    result.save("merged.safetensors")       # streamed, atomic, with provenance metadata
+    write_merge("ties", "base.safetensors", inputs, "out/", k=20, scope="tensor", **{"lambda": 0.5})
+
+Inputs are checkpoint paths (any format ``open_checkpoint`` reads, HF folders included), task-vector
+files, :class:`~mergekit_dpt.taskvector.TaskVector` objects or in-memory state dicts; the base is a
+path or a state dict. Method parameters are keyword arguments, validated by the method's schema
+(``lambda`` may be spelled ``lam``); everything is validated before any file is opened.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+from collections.abc import Iterator, Mapping, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from mergekit_dpt.errors import ParameterError
+from mergekit_dpt.io import CheckpointWriter, side_files
+from mergekit_dpt.merge.engine import DTYPES, MergePlan, MergeSummary, Progress, TensorMerger, compute_statistics, timer
+from mergekit_dpt.merge.params import params_to_json, parse_params
+from mergekit_dpt.merge.reading import BaseLike, InputLike, InputSet, open_inputs
+from mergekit_dpt.merge.registry import MethodSpec, get_method
+from mergekit_dpt.merge.stats import Statistics
+from mergekit_dpt.provenance import METADATA_KEY, provenance
+
+PathLike = str | os.PathLike[str]
+
+
+def parse_weights(weights: str | Sequence[float] | None, num_tasks: int) -> tuple[float, ...]:
+    """``"1,0.5"`` or a sequence (one per task), default 1.0 each."""
+    if weights is None:
+        return (1.0,) * num_tasks
+    items: Sequence[Any] = weights.split(",") if isinstance(weights, str) else weights
+    try:
+        values = tuple(float(w) for w in items)
+    except (TypeError, ValueError):
+        raise ParameterError(f"--weights expects {num_tasks} comma-separated numbers, got {weights!r}") from None
+    if len(values) != num_tasks or not all(v == v and abs(v) != float("inf") for v in values):
+        raise ParameterError(f"--weights needs one finite number per input ({num_tasks}), got {weights!r}")
+    return values
+
+
+def _check_regex(pattern: str | None, option: str) -> None:
+    if pattern:
+        try:
+            re.compile(pattern)
+        except re.error as err:
+            raise ParameterError(f"invalid {option} regex {pattern!r}: {err}") from None
+
+
+def build_plan(
+    method: str | MethodSpec,
+    base: BaseLike | None,
+    inputs: Sequence[InputLike],
+    *,
+    names: Sequence[str] | None = None,
+    weights: str | Sequence[float] | None = None,
+    masks: Mapping[str, Any] | None = None,
+    seed: int = 0,
+    dtype: str = "same",
+    task_vectors: bool = False,
+    allow_missing: bool = False,
+    include: str | None = None,
+    exclude: str | None = None,
+    params: Mapping[str, Any] | None = None,
+) -> MergePlan:
+    """Validate everything (method, parameters, weights, options), then open the inputs."""
+    spec = get_method(method)
+    num = len(inputs)
+    parsed: Any = parse_params(spec.params, dict(params or {}), max(num, 1), spec.name)
+    if num < spec.min_tasks:
+        raise ParameterError(f"method {spec.name!r} needs at least {spec.min_tasks} input(s), got {num}")
+    weight_tuple = parse_weights(weights, num)
+    if spec.validate is not None:
+        spec.validate(parsed, weight_tuple)
+    if dtype not in DTYPES:
+        raise ParameterError(f"unknown --dtype {dtype!r}; choose one of {', '.join(DTYPES)}")
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ParameterError(f"--seed must be a non-negative integer, got {seed!r}")
+    if spec.requires_masks is not None and spec.requires_masks(parsed) and len(masks or {}) != num:
+        raise ParameterError(f"method {spec.name!r} with these parameters needs a --mask for every input")
+    _check_regex(include, "--include")
+    _check_regex(exclude, "--exclude")
+    opened = open_inputs(inputs, base=base, needs_base=spec.needs_base, names=names, masks=masks,
+                         task_vectors=task_vectors, allow_missing=allow_missing, include=include,
+                         exclude=exclude, method=spec.name,
+                         material_masks=spec.material_masks is not None and spec.material_masks(parsed))
+    return MergePlan(spec, parsed, weight_tuple, seed, opened, dtype)
+
+
+def _file_size(paths: Sequence[Path]) -> int:
+    return sum(p.stat().st_size for p in paths if p.is_file())
+
+
+def _describe(store: Any, label: str) -> dict[str, Any]:
+    files = [Path(p) for p in (getattr(store, "files", []) or [])]
+    info: dict[str, Any] = {"path": label, "size": _file_size(files)}
+    if hasattr(store, "header_sha256"):
+        info["header_sha256"] = store.header_sha256()
+    return info
+
+
+def merge_record(plan: MergePlan) -> dict[str, Any]:
+    """The provenance fields of a merge (method, parameters, seed, inputs, what was copied)."""
+    inputs = plan.inputs
+    tasks = []
+    for t, w in zip(inputs.tasks, plan.weights):
+        entry = {"name": t.name, "kind": t.kind, "weight": w, **_describe(t.reader, t.label)}
+        if t.mask is not None:
+            entry["mask"] = t.mask.label
+        tasks.append(entry)
+    copied: dict[str, list[str]] = {}
+    for key, reason in sorted(inputs.copied.items()):
+        copied.setdefault(reason, []).append(key)
+    record = {
+        "method": plan.spec.name, "parameters": params_to_json(plan.params), "weights": list(plan.weights),
+        "seed": plan.seed, "dtype": plan.dtype, "base": _describe(inputs.base, inputs.base_label),
+        "inputs": tasks, "copied_from_base": copied, "nonfloat_differs": inputs.nonfloat_differs,
+    }
+    epoch = os.environ.get("SOURCE_DATE_EPOCH")
+    if epoch and epoch.isdigit():  # reproducible builds: a fixed creation time gives bit-identical files
+        import time
+
+        record["created"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(int(epoch)))
+    return record
+
+
+class MergeResult(Mapping[str, torch.Tensor]):
+    """A merged state dict, computed lazily tensor by tensor (``save`` streams it to disk)."""
+
+    def __init__(self, plan: MergePlan) -> None:
+        self.plan = plan
+        self._stats: Statistics | None = None
+
+    @property
+    def inputs(self) -> InputSet:
+        return self.plan.inputs
+
+    def statistics(self, progress: Progress | None = None) -> Statistics:
+        """The whole-model statistics (computed on first use, in streaming passes)."""
+        if self._stats is None:
+            self._stats = compute_statistics(self.plan, progress)
+        return self._stats
+
+    def __getitem__(self, key: str) -> torch.Tensor:
+        inputs = self.inputs
+        canonical = inputs.aliases.get(key, key)
+        if canonical not in inputs.base.keys():
+            raise KeyError(key)
+        merger = TensorMerger(self.plan, self.statistics())
+        value = merger.merge(canonical) if canonical in set(inputs.keys) else merger.copy(canonical)
+        return value.view(inputs.shape(canonical)).clone()
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self.inputs.output_keys())
+
+    def __len__(self) -> int:
+        return len(self.inputs.output_keys())
+
+    def to_dict(self, progress: Progress | None = None) -> dict[str, torch.Tensor]:
+        """Every tensor in memory (small models; use :meth:`save` for large ones)."""
+        merger = TensorMerger(self.plan, self.statistics(progress))
+        return {name: value.clone() for name, value, _ in merger.tensors(progress)}
+
+    def metadata(self) -> dict[str, str]:
+        return provenance("merge", **merge_record(self.plan))
+
+    def save(self, path: PathLike, *, max_shard_size: int | str | None = None,
+             progress: Progress | None = None) -> MergeSummary:
+        """Write the merge as safetensors (a file, or an HF folder for a path without .safetensors)."""
+        start = timer()
+        target = Path(os.fspath(path))
+        folder = not target.name.endswith(".safetensors")
+        base_dir = Path(self.inputs.base_label)
+        copy = side_files(base_dir) if folder and base_dir.is_dir() else []
+        shard = max_shard_size if max_shard_size is not None else ("5GB" if folder else None)
+        record = merge_record(self.plan)
+        writer = CheckpointWriter(target, self.plan.output_specs(), provenance("merge", **record),
+                                  max_shard_size=shard, protect=self.inputs.files(), copy_files=copy)
+        stats = self.statistics(progress)
+        merger = TensorMerger(self.plan, stats)
+        with writer, ThreadPoolExecutor(1, thread_name_prefix="dptmerge-write") as pool:
+            pending: Future[None] | None = None
+            for name, value, sync in merger.tensors(progress, overlap=True):
+                if pending is not None:
+                    pending.result()
+                pending = pool.submit(writer.write, name, value)  # pwrite overlaps the next tensor
+                if sync:
+                    pending.result()
+                    pending = None
+            if pending is not None:
+                pending.result()
+            if stats.summary():
+                meta = json.loads(provenance("merge", **record)[METADATA_KEY])
+                writer.update_metadata({METADATA_KEY: json.dumps({**meta, "statistics": stats.summary()},
+                                                                 sort_keys=True, default=str)})
+        return self._summary(writer.files, timer() - start, stats)
+
+    def _summary(self, files: Sequence[Path], seconds: float, stats: Statistics) -> MergeSummary:
+        inputs = self.inputs
+        return MergeSummary(
+            method=self.plan.spec.name, parameters=params_to_json(self.plan.params),
+            output=[str(f) for f in files], tensors_merged=len(inputs.keys), tensors_copied=len(inputs.copied),
+            num_params=sum(inputs.numel(k) for k in inputs.keys), seconds=round(seconds, 3),
+            statistics=stats.summary(), skipped=sorted(k for k, r in inputs.copied.items() if r == "missing"),
+        )
+
+
+def merge(
+    method: str | MethodSpec,
+    base: BaseLike | None,
+    inputs: Sequence[InputLike],
+    *,
+    names: Sequence[str] | None = None,
+    weights: str | Sequence[float] | None = None,
+    masks: Mapping[str, Any] | None = None,
+    seed: int = 0,
+    dtype: str = "same",
+    task_vectors: bool = False,
+    allow_missing: bool = False,
+    include: str | None = None,
+    exclude: str | None = None,
+    **params: Any,
+) -> MergeResult:
+    """Merge ``inputs`` onto ``base`` with ``method``; returns a lazy :class:`MergeResult`.
+
+    ``masks`` maps a task (its name, input path or 1-based index) to a DPT mask file or dict.
+    ``dtype`` is the output dtype: ``same`` (each tensor's base dtype), ``float32``, ``bfloat16``,
+    ``float16``. Parameters not known to the method raise :class:`ParameterError`.
+    """
+    plan = build_plan(method, base, inputs, names=names, weights=weights, masks=masks, seed=seed, dtype=dtype,
+                      task_vectors=task_vectors, allow_missing=allow_missing, include=include, exclude=exclude,
+                      params=params)
+    return MergeResult(plan)
+
+
+def write_merge(
+    method: str | MethodSpec,
+    base: BaseLike | None,
+    inputs: Sequence[InputLike],
+    output: PathLike,
+    *,
+    max_shard_size: int | str | None = None,
+    progress: Progress | None = None,
+    **options: Any,
+) -> MergeSummary:
+    """:func:`merge` then :meth:`MergeResult.save` to ``output`` (same options and parameters)."""
+    return merge(method, base, inputs, **options).save(output, max_shard_size=max_shard_size, progress=progress)

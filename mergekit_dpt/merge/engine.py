@@ -1,0 +1,251 @@
+"""The streaming merge engine.
+
+One merge = a :class:`MergePlan` (method, validated parameters, weights, seed, opened inputs) run in
+passes over the inputs, tensor by tensor:
+
+1. global top-K statistics (if the method asks for them): one :func:`select_scoped` call per tie
+   rule, exact, two streaming passes for float32 whatever the number of tasks;
+2. model-wide sums (if asked for, e.g. the TIES majority sign): one pass;
+3. the merge pass: for each tensor, read the base and every task's delta into reused buffers,
+   restrict to DPT masks, run the method's ``prepare`` and per-tensor selections, ``combine``, add
+   the base, cast to the output dtype, hand to the writer.
+
+Peak memory is about (tasks + 2) x the largest tensor (base, deltas, result) plus chunk-sized
+temporaries; nothing scales with the number of tensors. Non-floating tensors, tensors excluded by
+``--include``/``--exclude`` or missing from an input (``--allow-missing``) are copied from the base;
+tied aliases are merged once and written again under each name.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+
+from mergekit_dpt.errors import ParameterError
+from mergekit_dpt.io import TensorInfo
+from mergekit_dpt.merge.context import TaskTensor, TensorContext
+from mergekit_dpt.merge.reading import Fetched, InputSet
+from mergekit_dpt.merge.registry import MethodSpec
+from mergekit_dpt.merge.stats import ModelSum, Statistics, TopK, global_selections, tensor_selections
+from mergekit_dpt.taskvector.stores import Buffers
+
+ASYNC_NUMEL = 1 << 22  # tensors up to this size are double-buffered so writing overlaps computing
+DTYPES: dict[str, torch.dtype | None] = {
+    "same": None, "float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16,
+    "float64": torch.float64,
+}
+
+
+@dataclass(frozen=True)
+class ProgressEvent:
+    """Where a merge is: bytes and tensors done in the current stage."""
+
+    stage: str  # "statistics" | "sums" | "merging"
+    done: int
+    total: int
+    tensors: int
+    tensors_total: int
+
+
+Progress = Callable[[ProgressEvent], None]
+
+
+@dataclass(frozen=True)
+class MergePlan:
+    """Everything a merge needs, validated; files are open."""
+
+    spec: MethodSpec
+    params: Any
+    weights: tuple[float, ...]
+    seed: int
+    inputs: InputSet
+    dtype: str = "same"
+
+    def output_dtype(self, key: str) -> torch.dtype:
+        stored = self.inputs.base.dtype(key)
+        forced = DTYPES[self.dtype]
+        return forced if forced is not None and stored.is_floating_point else stored
+
+    def requests(self) -> list[Any]:
+        return self.spec.requests(self.params, self.inputs.num_tasks)
+
+    def output_specs(self) -> list[TensorInfo]:
+        return [TensorInfo(k, self.inputs.shape(k), self.output_dtype(k)) for k in self.inputs.output_keys()]
+
+
+class _Meter:
+    """Turns byte counts into ProgressEvents for one stage."""
+
+    def __init__(self, progress: Progress | None, stage: str, total: int, tensors_total: int) -> None:
+        self.progress, self.stage, self.total, self.tensors_total = progress, stage, total, tensors_total
+        self.done = self.tensors = 0
+
+    def __call__(self, nbytes: int, tensors: int = 1) -> None:
+        self.done += nbytes
+        self.tensors += tensors
+        if self.progress is not None:
+            self.progress(ProgressEvent(self.stage, self.done, max(self.total, self.done), self.tensors,
+                                        max(self.tensors_total, self.tensors)))
+
+
+def _pass_bytes(inputs: InputSet) -> int:
+    return sum(inputs.base_nbytes(k) + sum(inputs.task_nbytes(t, k) for t in range(inputs.num_tasks))
+               for k in inputs.keys)
+
+
+def compute_statistics(plan: MergePlan, progress: Progress | None = None) -> Statistics:
+    """The whole-model statistics the method asks for (streaming passes; none for most methods)."""
+    requests = plan.requests()
+    topk = [r for r in requests if isinstance(r, TopK) and r.scope == "global"]
+    sums = [r for r in requests if isinstance(r, ModelSum)]
+    stats = Statistics({}, {}, {})
+    inputs = plan.inputs
+    if topk:
+        meter = _Meter(progress, "statistics", 2 * _pass_bytes(inputs), 2 * len(inputs.keys) * inputs.num_tasks)
+        stats.selections = global_selections(topk, inputs, plan.spec.prepare, plan.params, plan.seed, meter)
+    if sums:
+        meter = _Meter(progress, "sums", _pass_bytes(inputs), len(inputs.keys))
+        merger = TensorMerger(plan, stats)
+        totals = dict.fromkeys((r.label for r in sums), 0.0)
+        for key in inputs.keys:
+            ctx = merger.context(key)
+            for r in sums:
+                totals[r.label] += r.contribution(ctx)
+            meter(merger.bytes_of(key))
+        stats.sums = totals
+    return stats
+
+
+class TensorMerger:
+    """Merges one tensor at a time into reused buffers (results are borrowed until the next call)."""
+
+    def __init__(self, plan: MergePlan, stats: Statistics) -> None:
+        self.plan = plan
+        self.stats = stats
+        self._inline = [r for r in plan.requests() if isinstance(r, TopK) and r.scope == "tensor"]
+        self._cache: dict[str, dict[str, Any]] = stats.tensor_selections  # per-tensor selections (small)
+        self._scratch = Buffers()
+
+    def bytes_of(self, key: str) -> int:
+        inputs = self.plan.inputs
+        return inputs.base_nbytes(key) + sum(inputs.task_nbytes(t, key) for t in range(inputs.num_tasks))
+
+    def context(self, key: str, slot: str = "0", fetched: Fetched | None = None) -> TensorContext:
+        """The method's view of tensor ``key``: base, prepared masked deltas, selections."""
+        plan, inputs = self.plan, self.plan.inputs
+        base = inputs.read_base(key, fetched)
+        masks = [inputs.read_mask(t, key) for t in range(inputs.num_tasks)]
+        deltas = []
+        for t in range(inputs.num_tasks):
+            delta = inputs.read_delta(t, key, base, inputs.buffer(f"delta{t}", key), fetched)
+            mask = masks[t]
+            if mask is not None:
+                delta.mul_(mask)
+            if plan.spec.prepare is not None:
+                task = TaskTensor(key, t, inputs.shape(key), plan.seed, masks[t])
+                delta = plan.spec.prepare(delta, task, plan.params).reshape(-1)
+            deltas.append(delta)
+        selections: dict[str, Any] = dict(self.stats.selections)
+        if self._inline:
+            if key not in self._cache:  # computed once, in the first pass that reaches this tensor
+                self._cache[key] = tensor_selections(self._inline, key, deltas, masks)
+            selections.update(self._cache[key])
+        return TensorContext(key, inputs.shape(key), base, deltas, plan.weights, plan.seed, masks, selections,
+                             self.stats.sums, self._scratch, lambda: inputs.buffer(f"out{slot}", key))
+
+    def merge(self, key: str, slot: str = "0", fetched: Fetched | None = None) -> torch.Tensor:
+        """theta_0 + combine(...) for one merged tensor, flat, in the output dtype.
+
+        The result lives in the output buffers of ``slot`` (borrowed until that slot is used again).
+        """
+        ctx = self.context(key, slot, fetched)
+        result = self.plan.spec.combine(ctx, self.plan.params)
+        if not isinstance(result, torch.Tensor) or result.numel() != ctx.numel:
+            raise ParameterError(f"method {self.plan.spec.name!r} returned a {type(result).__name__} "
+                                 f"{_shape_of(result)} for tensor {key!r} of shape {list(ctx.shape)}")
+        out = ctx.out
+        flat = result.reshape(-1)
+        if flat.data_ptr() != out.data_ptr() or flat.dtype != out.dtype:
+            out.copy_(flat)
+        out.add_(ctx.base)
+        return self._cast(key, out, slot)
+
+    def copy(self, key: str, slot: str = "0") -> torch.Tensor:
+        """A tensor copied from the base, in the output dtype (borrowed like :meth:`merge`)."""
+        return self._cast(key, self.plan.inputs.read_copy(key, f"copy{slot}"), slot)
+
+    def _cast(self, key: str, flat: torch.Tensor, slot: str) -> torch.Tensor:
+        dtype = self.plan.output_dtype(key)
+        if flat.dtype == dtype:
+            return flat
+        cast = self.plan.inputs.buffer(f"cast{slot}", key, dtype)
+        cast.copy_(flat)
+        return cast
+
+    def tensors(self, progress: Progress | None = None,
+                overlap: bool = False) -> Iterator[tuple[str, torch.Tensor, bool]]:
+        """(name, value, sync) for every output tensor, in name order, aliases right after their tensor.
+
+        A value is borrowed until the next one is produced; with ``overlap``, tensors of at most
+        ASYNC_NUMEL entries alternate between two buffer slots, so a value stays valid while the
+        next one is computed (``sync`` is False), and the caller may write it in the background.
+        """
+        inputs = self.plan.inputs
+        merged = set(inputs.keys)
+        by_canonical: dict[str, list[str]] = {}
+        for alias, canonical in inputs.aliases.items():
+            by_canonical.setdefault(canonical, []).append(alias)
+        meter = _Meter(progress, "merging", _pass_bytes(inputs), len(inputs.output_keys()))
+        keys = [k for k in inputs.output_keys() if k not in inputs.aliases]
+        prefetch = overlap and inputs.can_prefetch()
+        reader = ThreadPoolExecutor(1, thread_name_prefix="dptmerge-read") if prefetch else None
+        ahead: Future[Fetched] | None = None
+        try:
+            for index, key in enumerate(keys):
+                fetched = ahead.result() if ahead is not None else None
+                ahead = None
+                nxt = keys[index + 1] if index + 1 < len(keys) else None
+                if reader is not None and nxt in merged and inputs.numel(nxt) <= ASYNC_NUMEL:
+                    ahead = reader.submit(inputs.fetch, nxt, str((index + 1) % 2))  # read while computing
+                small = overlap and inputs.numel(key) <= ASYNC_NUMEL
+                slot = str(index % 2) if small else "big"
+                value = self.merge(key, slot, fetched) if key in merged else self.copy(key, slot)
+                value = value.view(inputs.shape(key))
+                yield key, value, not small
+                for alias in sorted(by_canonical.get(key, [])):
+                    yield alias, value, not small
+                meter(self.bytes_of(key) if key in merged else 0, 1 + len(by_canonical.get(key, [])))
+        finally:
+            if reader is not None:
+                reader.shutdown(wait=True)
+
+
+def _shape_of(value: object) -> str:
+    return f"of shape {list(value.shape)}" if isinstance(value, torch.Tensor) else ""
+
+
+@dataclass(frozen=True)
+class MergeSummary:
+    """What a written merge did (also the ``--json`` output)."""
+
+    method: str
+    parameters: dict[str, Any]
+    output: list[str]
+    tensors_merged: int
+    tensors_copied: int
+    num_params: int
+    seconds: float
+    statistics: dict[str, Any]
+    skipped: list[str]
+
+    def to_json(self) -> dict[str, Any]:
+        return dict(self.__dict__)
+
+
+def timer() -> float:
+    return time.perf_counter()

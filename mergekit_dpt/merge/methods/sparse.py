@@ -1,0 +1,131 @@
+"""``sparse`` (the DPT paper's Sparse Merging) and ``localize_stitch`` (He et al., TMLR 2025).
+
+Both keep, per task, the top-K% coordinates of |tau_t| over the whole model and add them to theta_0;
+they differ where several tasks keep the same coordinate and at ties:
+
+* ``sparse``: theta_0 + lambda sum_t w_t M_t^(K) tau_t with M_t = 1(|tau_t| >= k-th largest)
+  (``exact_ge``), overlaps summed (``overlap=sum``, the paper's formula; ``mean`` divides by the
+  number of tasks claiming a coordinate). The headline setting is K = 1.
+* ``localize_stitch`` (dataless): gamma_t = 1(|tau_t| > k-th largest) (``strict_gt``, as the
+  reference ``create_basepatch``), stitched: a coordinate claimed by c tasks gets the mean of their
+  values. ``localize=mask`` uses each task's ``--mask`` as gamma_t instead, e.g. a mask learned
+  with :func:`mergekit_dpt.merge.learned_mask.learn_mask`.
+
+A task with a DPT mask (``--mask``) is restricted to it before the top-K.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+
+from mergekit_dpt.errors import ParameterError
+from mergekit_dpt.merge import steps
+from mergekit_dpt.merge.context import TensorContext
+from mergekit_dpt.merge.methods.ties import RULES, k_param
+from mergekit_dpt.merge.params import param, per_task
+from mergekit_dpt.merge.registry import MethodSpec
+from mergekit_dpt.merge.stats import StatRequest, TopK
+from mergekit_dpt.select import TieRule
+
+LOCALIZED = "localized"
+
+
+@dataclass(frozen=True)
+class SparseParams:
+    k: float | tuple[float, ...] = k_param(
+        1.0, "mask ratio K: percent of each task vector kept (paper: 1; its sweep 1-40)")
+    scope: str = param("global", "top-K over the whole model (the paper's percentile) or per tensor",
+        choices=("global", "tensor"))
+    overlap: str = param("sum", "a coordinate kept by several tasks: sum (the paper) or mean", choices=("sum", "mean"))
+    rule: str = param("exact_ge", "tie rule (exact_ge = 1(|tau| >= the K-th percentile), the paper)", choices=RULES)
+    lam: float = param(1.0, "scaling coefficient lambda (the paper: 1)", name="lambda")
+    dpt_masks: str = param("auto", "auto: a DPT material checkpoint is restricted to the <task>.mask.safetensors "
+                           "written beside it; ignore: only --mask", choices=("auto", "ignore"))
+
+
+def _claimed_combine(ctx: TensorContext, label: str | None, overlap: str, scale: float) -> torch.Tensor:
+    """scale * sum_t w_t M_t tau_t (/ claim counts for ``mean``); M_t is the top-K ``label`` or the DPT mask."""
+    exact = label is None or (overlap == "mean" and ctx.exact_masks_needed(label))
+    for c, sl in enumerate(ctx.chunks()):
+        if exact:
+            masks = [_claims(ctx, label, t, c, sl) for t in range(ctx.num_tasks)]
+            combine = steps.stitch if overlap == "mean" else steps.masked_sum
+            merged = combine([d[sl] for d in ctx.deltas], masks, ctx.weights)
+            ctx.out[sl] = merged if scale == 1 else merged * scale
+            continue
+        kept = [ctx.trim_(label, t, c) for t in range(ctx.num_tasks)]  # type: ignore[arg-type]
+        out = ctx.out[sl]
+        torch.mul(kept[0], ctx.weights[0] * scale, out=out)
+        for values, w in zip(kept[1:], ctx.weights[1:]):
+            out.add_(values, alpha=w * scale)
+        if overlap == "mean":  # kept entries are non-zero here, so |sign| counts the claims
+            count = ctx.scratch.get("count", sl.stop - sl.start, out.dtype).zero_()
+            for values in kept:
+                count.add_(values.sign().abs_())
+            out.div_(count.clamp_(min=1))
+    return ctx.out
+
+
+def _claims(ctx: TensorContext, label: str | None, t: int, c: int, sl: slice) -> torch.Tensor:
+    if label is not None:
+        return ctx.keep(label, t, c).clone()
+    mask = ctx.eligible_chunk(t, sl)
+    if mask is None:
+        raise ParameterError("localize_stitch with localize=mask needs a --mask for every task")
+    return mask
+
+
+def sparse_stats(p: SparseParams, num_tasks: int) -> Sequence[StatRequest]:
+    return [TopK(LOCALIZED, per_task(p.k, num_tasks), TieRule.parse(p.rule), p.scope)]
+
+
+def sparse_combine(ctx: TensorContext, p: SparseParams) -> torch.Tensor:
+    return _claimed_combine(ctx, LOCALIZED, p.overlap, p.lam)
+
+
+SPARSE = MethodSpec(
+    name="sparse",
+    summary="Sparse Merging (DPT paper): theta_0 + sum_t M_t^(K) tau_t, top-K% per task over the whole model.",
+    reference="Seo et al., 'Unified Prediction and Planning via Conflict-Aware Disjoint Parameter Training' "
+              "(Sparse Merging); merge-methods.md section 8.",
+    params=SparseParams,
+    combine=sparse_combine,
+    stats=sparse_stats,
+    material_masks=lambda p: p.dpt_masks == "auto",
+)
+
+
+@dataclass(frozen=True)
+class LocalizeStitchParams:
+    k: float | tuple[float, ...] = k_param(
+        5.0, "sparsity s in percent: the top-s% of each |tau_t| localized (language dataless: 5)")
+    localize: str = param("dataless", "dataless (top-K% magnitudes) or mask (each task's --mask, e.g. learned)",
+        choices=("dataless", "mask"))
+    rule: str = param("strict_gt", "tie rule (strict_gt = |tau| > the k-th largest, the reference)", choices=RULES)
+    lam: float = param(1.0, "scaling of the stitched vector (the reference has none: 1)", name="lambda")
+
+
+def localize_stats(p: LocalizeStitchParams, num_tasks: int) -> Sequence[StatRequest]:
+    if p.localize == "mask":
+        return []
+    return [TopK(LOCALIZED, per_task(p.k, num_tasks), TieRule.parse(p.rule), "global")]
+
+
+def localize_combine(ctx: TensorContext, p: LocalizeStitchParams) -> torch.Tensor:
+    return _claimed_combine(ctx, LOCALIZED if p.localize == "dataless" else None, "mean", p.lam)
+
+
+LOCALIZE_STITCH = MethodSpec(
+    name="localize_stitch",
+    summary="Localize-and-Stitch: top-K% per task (strict >), overlapping coordinates averaged.",
+    reference="He et al., 'Localize-and-Stitch', TMLR 2025 (arXiv 2408.13656); uiuctml/Localize-and-Stitch.",
+    params=LocalizeStitchParams,
+    combine=localize_combine,
+    stats=localize_stats,
+    requires_masks=lambda p: p.localize == "mask",
+)
+
+SPECS = (SPARSE, LOCALIZE_STITCH)

@@ -1,0 +1,388 @@
+"""The inputs of a merge: the base, every task's delta and DPT mask, read tensor by tensor into
+reused buffers (fresh allocations page-fault and dominate streaming passes).
+
+:func:`open_inputs` resolves paths, task-vector files, :class:`TaskVector` objects and in-memory
+state dicts through :func:`mergekit_dpt.taskvector.loading.load_inputs` (strict names and shapes,
+``--allow-missing``, ``--include``/``--exclude``, base checks of task-vector files) and decides, for
+every tensor of the base, whether it is merged or copied from the base (and why).
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import warnings
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from mergekit_dpt.errors import (
+    KeyMismatchError,
+    NonFiniteError,
+    ParameterError,
+    ShapeMismatchError,
+    format_names,
+)
+from mergekit_dpt.merge.masks import MaskFile, open_mask
+from mergekit_dpt.taskvector import TaskVector
+from mergekit_dpt.taskvector.loading import default_names, load_inputs
+from mergekit_dpt.taskvector.stores import Buffers, compute_dtype
+
+InputLike = str | os.PathLike[str] | TaskVector | Mapping[str, torch.Tensor]
+BaseLike = str | os.PathLike[str] | Mapping[str, torch.Tensor]
+
+
+@dataclass
+class TaskInput:
+    """One task: where its delta comes from."""
+
+    name: str
+    label: str
+    kind: str  # "finetuned" (reader - base) | "stored" (a task-vector file) | "vector" | "reference" (zero)
+    reader: Any = None
+    vector: TaskVector | None = None
+    metadata: Mapping[str, str] = field(default_factory=dict)
+    mask: MaskFile | None = None
+    buffers: Buffers = field(default_factory=Buffers)
+
+    def files(self) -> list[Path]:
+        return list(getattr(self.reader, "files", []) or [])
+
+
+@dataclass(frozen=True)
+class Fetched:
+    """One tensor's stored values, read ahead (see :meth:`InputSet.fetch`)."""
+
+    key: str
+    base: torch.Tensor
+    tasks: list[torch.Tensor | None]
+
+
+@dataclass
+class InputSet:
+    """The opened inputs of a merge and the fate of every base tensor."""
+
+    base: Any  # a Checkpoint or DictStore; for base-less linear merges, the first input
+    base_label: str
+    tasks: list[TaskInput]
+    keys: list[str]  # merged floating tensors (canonical names, sorted)
+    copied: dict[str, str]  # base tensor -> why it is copied unchanged
+    aliases: dict[str, str]  # tied alias -> canonical name (merged once)
+    nonfloat_differs: list[str] = field(default_factory=list)
+    buffers: Buffers = field(default_factory=Buffers)
+
+    @property
+    def num_tasks(self) -> int:
+        return len(self.tasks)
+
+    @property
+    def has_masks(self) -> bool:
+        return any(t.mask is not None for t in self.tasks)
+
+    def output_keys(self) -> list[str]:
+        return list(self.base.keys())
+
+    def shape(self, key: str) -> tuple[int, ...]:
+        return tuple(self.base.shape(key))
+
+    def numel(self, key: str) -> int:
+        n = 1
+        for s in self.shape(key):
+            n *= s
+        return n
+
+    def compute_dtype(self, key: str) -> torch.dtype:
+        dtypes = [self.base.dtype(key)]
+        dtypes += [t.reader.dtype(key) for t in self.tasks if t.kind in ("finetuned", "stored")]
+        return compute_dtype(*dtypes)
+
+    def base_nbytes(self, key: str) -> int:
+        return self.numel(key) * self.base.dtype(key).itemsize
+
+    def task_nbytes(self, task: int, key: str) -> int:
+        t = self.tasks[task]
+        if t.kind in ("finetuned", "stored"):
+            return self.numel(key) * t.reader.dtype(key).itemsize
+        return 0
+
+    def buffer(self, name: str, key: str, dtype: torch.dtype | None = None) -> torch.Tensor:
+        """A reused flat buffer sized for ``key`` (compute dtype unless given)."""
+        return self.buffers.get(name, self.numel(key), dtype or self.compute_dtype(key))
+
+    def read_base(self, key: str, raw: Fetched | None = None) -> torch.Tensor:
+        """The base values of ``key``, flat, in the compute dtype (a reused buffer)."""
+        cdtype = self.compute_dtype(key)
+        if raw is not None:
+            return raw.base if raw.base.dtype == cdtype else self.buffer("base", key).copy_(raw.base)
+        return _read_as(self.base, key, self.buffer("base", key), self.buffers, cdtype)
+
+    def read_delta(self, task: int, key: str, base: torch.Tensor, out: torch.Tensor,
+                   raw: Fetched | None = None) -> torch.Tensor:
+        """Task ``task``'s delta of ``key`` into ``out`` (or into its prefetched buffer); NaN/Inf refused."""
+        t = self.tasks[task]
+        if t.kind == "reference":
+            return out.zero_()
+        if t.kind == "vector":
+            if t.vector is None:  # pragma: no cover - open_inputs sets it for this kind
+                raise ParameterError(f"{t.label} has no task vector")
+            out.copy_(t.vector.read_into(key, t.buffers).reshape(-1))
+        else:
+            stored = raw.tasks[task] if raw is not None else None
+            if stored is not None and stored.dtype == out.dtype:
+                out = stored
+            elif stored is not None:
+                out.copy_(stored)
+            else:
+                _read_as(t.reader, key, out, self.buffers, out.dtype)
+            if t.kind == "finetuned":
+                out.sub_(base)
+        if not _finite(out):
+            _raise_nonfinite(key, out, base, t.label, self.base_label)
+        return out
+
+    def can_prefetch(self) -> bool:
+        """Whether every input is a file read by positional I/O (worth reading ahead in a thread)."""
+        stores = [self.base, *(t.reader for t in self.tasks if t.kind in ("finetuned", "stored"))]
+        return all(hasattr(s, "files") for s in stores) and all(t.kind != "vector" for t in self.tasks)
+
+    def fetch(self, key: str, slot: str) -> Fetched:
+        """Read ``key``'s stored base and task tensors into the buffers of ``slot`` (I/O only)."""
+        n = self.numel(key)
+        base = self.base.get_tensor(key, out=self.buffers.get(f"pre{slot}.base", n, self.base.dtype(key)))
+        tasks: list[torch.Tensor | None] = []
+        for i, t in enumerate(self.tasks):
+            if t.kind in ("finetuned", "stored"):
+                buf = self.buffers.get(f"pre{slot}.{i}", n, t.reader.dtype(key))
+                tasks.append(t.reader.get_tensor(key, out=buf).reshape(-1))
+            else:
+                tasks.append(None)
+        return Fetched(key, base.reshape(-1), tasks)
+
+    def read_mask(self, task: int, key: str) -> torch.Tensor | None:
+        mask = self.tasks[task].mask
+        return None if mask is None else mask.get(key, self.numel(key))
+
+    def read_copy(self, key: str, buffer: str = "copy") -> torch.Tensor:
+        """A copied tensor's base value (the reused buffer ``buffer`` of its own dtype)."""
+        dtype = self.base.dtype(key)
+        flat = self.buffers.get(buffer, self.numel(key), dtype)
+        return self.base.get_tensor(key, out=flat).reshape(-1)
+
+    def files(self) -> list[Path]:
+        paths = list(getattr(self.base, "files", []) or [])
+        for t in self.tasks:
+            paths += t.files()
+            if t.mask is not None:
+                paths += t.mask.files
+        return paths
+
+
+def _read_as(store: Any, key: str, out: torch.Tensor, buffers: Buffers, dtype: torch.dtype) -> torch.Tensor:
+    stored = store.dtype(key)
+    if stored == dtype:
+        return store.get_tensor(key, out=out).reshape(-1)
+    stage = buffers.get("stage", out.numel(), stored)
+    out.copy_(store.get_tensor(key, out=stage).reshape(-1))
+    return out
+
+
+def _finite(values: torch.Tensor) -> bool:
+    if values.numel() == 0:
+        return True
+    total = float(values.sum())
+    if total == total and abs(total) != float("inf"):
+        return True
+    return bool(torch.isfinite(values).all())  # the sum may overflow on finite values
+
+
+def _raise_nonfinite(key: str, delta: torch.Tensor, base: torch.Tensor, label: str, base_label: str) -> None:
+    culprit = base_label if not _finite(base) else label
+    nan = int(torch.isnan(delta).sum())
+    inf = int(torch.isinf(delta).sum())
+    raise NonFiniteError(
+        f"tensor {key!r} of {culprit} holds NaN or Inf values ({nan} NaN, {inf} Inf in the task vector of "
+        f"{label}); merging would spread them - fix or re-export the checkpoint"
+    )
+
+
+def open_inputs(
+    inputs: Sequence[InputLike],
+    *,
+    base: BaseLike | None,
+    needs_base: bool,
+    names: Sequence[str] | None = None,
+    masks: Mapping[str, Any] | None = None,
+    task_vectors: bool = False,
+    allow_missing: bool = False,
+    include: str | None = None,
+    exclude: str | None = None,
+    method: str = "",
+    material_masks: bool = False,
+) -> InputSet:
+    """Open and check every input (see the module docstring).
+
+    ``material_masks``: a DPT material checkpoint (provenance kind "material") without a ``--mask``
+    is restricted to the ``<task>.mask.safetensors`` that DPT writes beside it.
+    """
+    if not inputs:
+        raise ParameterError("merge needs at least one input (a fine-tuned checkpoint or a task vector)")
+    if base is None and needs_base:
+        raise ParameterError(f"method {method!r} needs --base (the pretrained checkpoint theta_0)")
+    reference = base is None
+    base_item: Any = inputs[0] if reference else base
+    if reference and isinstance(base_item, TaskVector):
+        raise ParameterError(f"method {method!r} without --base needs checkpoints as inputs, not task vectors")
+    labels = [str(i) if isinstance(i, (str, os.PathLike)) else f"<input {n}>" for n, i in enumerate(inputs)]
+    task_names = list(names) if names is not None else default_names(labels)
+    rest = list(inputs[1:]) if reference else list(inputs)
+    loaded = load_inputs(rest, base=base_item, names=task_names[1:] if reference else task_names,
+                         task_vectors=task_vectors, allow_missing=allow_missing, include=include,
+                         exclude=exclude) if rest else None
+    base_reader = loaded.base if loaded is not None else _open_store(base_item)
+    base_label = labels[0] if reference else (str(base) if isinstance(base, (str, os.PathLike)) else "<base>")
+    tasks = [_task_input(v) for v in loaded.vectors] if loaded is not None else []
+    if reference:
+        tasks.insert(0, TaskInput(task_names[0], labels[0], "reference", reader=base_reader))
+    _attach_masks(tasks, masks or {}, labels)
+    if material_masks:
+        _attach_material_masks(tasks)
+    return _plan_keys(base_reader, base_label, tasks, loaded, allow_missing, include, exclude)
+
+
+def _open_store(item: Any) -> Any:
+    from mergekit_dpt.io import open_checkpoint
+    from mergekit_dpt.taskvector.stores import DictStore
+
+    if isinstance(item, Mapping):
+        return DictStore(item, "<base>")
+    return open_checkpoint(item)
+
+
+def _task_input(v: Any) -> TaskInput:
+    if v.reader is None:
+        return TaskInput(v.name, v.label, "vector", vector=v.vector, metadata=v.metadata)
+    kind = "stored" if v.is_task_vector_file else "finetuned"
+    return TaskInput(v.name, v.label, kind, reader=v.reader, metadata=v.metadata)
+
+
+def _attach_masks(tasks: list[TaskInput], masks: Mapping[str, Any], labels: Sequence[str]) -> None:
+    for spec, source in masks.items():
+        index = _task_index(str(spec), tasks, labels)
+        if tasks[index].mask is not None:
+            raise ParameterError(f"two masks given for task {tasks[index].name!r}")
+        tasks[index].mask = open_mask(source)
+
+
+def _attach_material_masks(tasks: list[TaskInput]) -> None:
+    from mergekit_dpt.provenance import read_provenance
+
+    for t in tasks:
+        record = read_provenance(t.metadata) or {}
+        if t.mask is not None or t.kind != "finetuned" or record.get("kind") != "material":
+            continue
+        path = Path(t.label)
+        mask = path.with_name(f"{record.get('task') or path.name.split('.')[0]}.mask.safetensors")
+        if mask.is_file():
+            t.mask = open_mask(mask)
+        else:
+            warnings.warn(f"{t.label} is a DPT material but {mask} does not exist; its task vector is not "
+                          "restricted to a mask (pass --mask TASK=FILE)", stacklevel=3)
+
+
+def _task_index(spec: str, tasks: Sequence[TaskInput], labels: Sequence[str]) -> int:
+    for i, t in enumerate(tasks):
+        if spec in (t.name, t.label, labels[i] if i < len(labels) else None):
+            return i
+    if spec.isdigit() and 1 <= int(spec) <= len(tasks):
+        return int(spec) - 1
+    raise ParameterError(
+        f"--mask names task {spec!r}, but the tasks are {format_names([t.name for t in tasks])} "
+        f"(use a task name, an input path or a 1-based index)"
+    )
+
+
+def _regex_filter(keys: Sequence[str], include: str | None, exclude: str | None) -> list[str]:
+    inc = re.compile(include) if include else None
+    exc = re.compile(exclude) if exclude else None
+    return [k for k in keys if (inc is None or inc.search(k)) and not (exc and exc.search(k))]
+
+
+def _plan_keys(
+    base: Any, base_label: str, tasks: list[TaskInput], loaded: Any, allow_missing: bool,
+    include: str | None, exclude: str | None,
+) -> InputSet:
+    aliases = dict(getattr(base, "aliases", {}) or {})
+    floating = [k for k in base.keys() if base.dtype(k).is_floating_point and k not in aliases]
+    wanted = _regex_filter(floating, include, exclude)
+    merged = set(loaded.keys) if loaded is not None else set(wanted)
+    extra = sorted(merged - set(floating) - set(aliases))
+    if extra and not allow_missing:
+        raise KeyMismatchError(f"the inputs hold tensors that {base_label} lacks: {format_names(extra)}. "
+                               "Pass --allow-missing to leave them out.", unexpected=extra)
+    missing = sorted(set(wanted) - merged)
+    if missing and not allow_missing:
+        raise KeyMismatchError(f"{base_label} has tensors that not every input holds: {format_names(missing)}. "
+                               "Pass --allow-missing to copy them from the base.", missing=missing)
+    keys = sorted(set(wanted) & merged)
+    if not keys:
+        raise KeyMismatchError("no floating tensor is left to merge (check --include/--exclude and the inputs)")
+    copied = _copied_reasons(base, aliases, keys, missing)
+    inputs = InputSet(base, base_label, tasks, keys, copied, aliases)
+    _check_shapes(inputs)
+    _check_masks(inputs)
+    inputs.nonfloat_differs = _nonfloat_disagreements(inputs)
+    return inputs
+
+
+def _copied_reasons(
+    base: Any, aliases: Mapping[str, str], keys: Sequence[str], missing: Sequence[str]
+) -> dict[str, str]:
+    merged, absent = set(keys), set(missing)
+    copied = {}
+    for key in base.keys():
+        if key in merged:
+            continue
+        if key in aliases:
+            copied[key] = "alias" if aliases[key] in merged else "alias of a copied tensor"
+        elif not base.dtype(key).is_floating_point:
+            copied[key] = "not floating"
+        else:
+            copied[key] = "missing" if key in absent else "excluded"
+    return copied
+
+
+def _check_shapes(inputs: InputSet) -> None:
+    for t in inputs.tasks:
+        if t.kind == "reference":
+            continue
+        for key in inputs.keys:
+            shape = tuple(t.vector.shape(key)) if t.vector is not None else tuple(t.reader.shape(key))
+            if shape != inputs.shape(key):
+                raise ShapeMismatchError(f"tensor {key!r} has shape {list(shape)} in {t.label} but "
+                                         f"{list(inputs.shape(key))} in {inputs.base_label}")
+
+
+def _check_masks(inputs: InputSet) -> None:
+    for t in inputs.tasks:
+        if t.mask is not None:
+            t.mask.check(inputs.keys, {k: inputs.shape(k) for k in inputs.keys}, set(inputs.base.keys()))
+
+
+def _nonfloat_disagreements(inputs: InputSet) -> list[str]:
+    """Integer/bool tensors (copied from the base) whose value differs in a fine-tuned input."""
+    differ = []
+    for key, reason in inputs.copied.items():
+        if reason != "not floating":
+            continue
+        value = inputs.base.get_tensor(key)
+        for t in inputs.tasks:
+            if t.kind == "finetuned" and key in t.reader.keys() and not torch.equal(t.reader.get_tensor(key), value):
+                differ.append(key)
+                break
+    if differ:
+        warnings.warn(f"integer/bool tensors differ between the inputs and the base; the base values are kept: "
+                      f"{format_names(differ)}", stacklevel=3)
+    return differ

@@ -1,0 +1,255 @@
+"""Whole-model statistics a method asks for, computed by the engine in streaming passes.
+
+Two kinds of request (a method's ``stats(params, num_tasks)`` returns a list of them):
+
+* :class:`TopK`: one top-K% selection per task over the task's prepared, masked delta, either over
+  the whole model (``scope="global"``: exact, through :func:`mergekit_dpt.select.select_scoped`, two
+  streaming passes for float32 whatever the number of tasks and requests) or per tensor (computed
+  in memory while merging). ``ctx.keep(label, task, chunk)`` then gives the keep-masks.
+* :class:`ModelSum`: a scalar summed over all merged tensors, from ``contribution(ctx)`` (e.g. the
+  TIES majority sign, sign(sum over coordinates of the elected signs)); one extra pass, run after the
+  selections are known.
+
+Top-K counts are ``floor(d * K / 100)`` of the scope's d coordinates, in exact decimal arithmetic.
+A DPT mask restricts which coordinates may be selected; K still counts from the whole scope (the
+k kept are the largest of the mask), capped at the mask's size.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+import torch
+
+from mergekit_dpt.merge.bracket import bracket_selection
+from mergekit_dpt.merge.context import TaskTensor, chunk_name, chunk_slices
+from mergekit_dpt.select import MappingSource, Selection, TieRule, keep_count, select_scoped
+from mergekit_dpt.select.radix import scope_sizes
+from mergekit_dpt.taskvector.stores import Buffers
+
+if TYPE_CHECKING:
+    from mergekit_dpt.merge.context import TensorContext
+    from mergekit_dpt.merge.reading import InputSet
+
+Progress = Callable[[int, int], None]  # (bytes read, task tensors read) since the last call
+
+
+@dataclass(frozen=True)
+class TopK:
+    """Per-task top-K% keep-masks (``percent`` per task) under tie rule ``rule``."""
+
+    label: str
+    percent: tuple[float, ...]
+    rule: TieRule
+    scope: str = "global"  # "global" (over the whole model) | "tensor" (each tensor on its own)
+    min_keep: int = 0  # per-tensor scope: keep at least this many per tensor (mergekit keeps 1)
+
+    def __post_init__(self) -> None:
+        if self.scope not in ("global", "tensor"):
+            raise ValueError(f"TopK scope must be 'global' or 'tensor', got {self.scope!r}")
+
+
+@dataclass(frozen=True)
+class ModelSum:
+    """A model-wide scalar: the sum over merged tensors of ``contribution(ctx)``."""
+
+    label: str
+    contribution: Callable[[TensorContext], float]
+
+
+StatRequest = TopK | ModelSum
+
+
+@dataclass
+class Statistics:
+    """What the engine computed: global selections (label -> one per task) and model sums.
+
+    ``tensor_selections`` caches per-tensor selections (tensor -> label -> one per task) computed
+    during the sums pass, so the merge pass does not compute them again.
+    """
+
+    selections: dict[str, list[Selection]]
+    sums: dict[str, float]
+    tensor_selections: dict[str, dict[str, list[Selection]]] = field(default_factory=dict)
+
+    def summary(self) -> dict[str, Any]:
+        """Thresholds and counts per selection, for the output metadata."""
+        out: dict[str, Any] = {}
+        for label, per_task in self.selections.items():
+            out[label] = [{"k": s.k, "kept": s.kept, "n": s.n, "threshold": s.threshold} for s in per_task]
+        return {"selections": out, "sums": dict(self.sums)} if out or self.sums else {}
+
+
+def keep_all(rule: TieRule, n: int) -> Selection:
+    """A selection keeping every coordinate (K = 100 under a rule that keeps ties)."""
+    return Selection(rule, n, n, n, None, None, True, torch.int32, {})
+
+
+def _count(n_scope: int, percent: float, n_eligible: int, min_keep: int = 0) -> int:
+    k = max(keep_count(n_scope, percent), min(min_keep, n_scope))
+    return min(k, n_eligible)
+
+
+def _full(request: TopK, task: int) -> bool:
+    return request.percent[task] == 100 and request.rule is not TieRule.STRICT_GT
+
+
+def tensor_selections(
+    requests: Sequence[TopK], key: str, deltas: Sequence[torch.Tensor], eligible: Sequence[torch.Tensor | None]
+) -> dict[str, list[Selection]]:
+    """Per-tensor selections of ``requests`` for one tensor (all tasks, chunk-named)."""
+    out: dict[str, list[Selection]] = {}
+    numel = deltas[0].numel() if deltas else 0
+    slices = chunk_slices(numel)
+    tensors: dict[str, torch.Tensor] = {}
+    masks: dict[str, torch.Tensor] = {}
+    scope_of: dict[str, int] = {}
+    names: list[list[str]] = []
+    for t, delta in enumerate(deltas):
+        names.append([chunk_name(t, key, c) for c in range(len(slices))])
+        for name, sl in zip(names[t], slices):
+            tensors[name] = delta[sl]
+            scope_of[name] = t
+            if eligible[t] is not None:
+                masks[name] = eligible[t][sl]  # type: ignore[index]
+    elig = masks if masks else None
+    source = MappingSource(tensors)
+    sizes = scope_sizes(source, scope_of, elig)
+
+    def fast(rule: TieRule, t: int, k: int) -> Selection | None:
+        return bracket_selection(rule, deltas[t], k, sizes.get(t, 0), slices, names[t])
+
+    for rule in {r.rule for r in requests}:
+        group = [r for r in requests if r.rule is rule]
+        _select_group(group, len(deltas), numel, sizes, source, scope_of, elig, out, fast)
+    return out
+
+
+def _select_group(
+    group: Sequence[TopK],
+    num_tasks: int,
+    n_scope: int,
+    sizes: Mapping[int, int],
+    source: Any,
+    scope_of: Mapping[str, int],
+    eligible: Any,
+    out: dict[str, list[Selection]],
+    fast: Callable[[TieRule, int, int], Selection | None] | None = None,
+) -> None:
+    """Selections for the requests of one rule (scope id of task t is t): ``fast`` first, else one
+    select_scoped call for the rest."""
+    rule = group[0].rule
+    wanted: list[tuple[int, int]] = []
+    slots: list[tuple[str, int]] = []
+    for request in group:
+        out[request.label] = [keep_all(rule, sizes.get(t, 0)) for t in range(num_tasks)]
+        for t in range(num_tasks):
+            if _full(request, t) and eligible is None:
+                continue
+            k = _count(n_scope, request.percent[t], sizes.get(t, 0), request.min_keep)
+            quick = fast(rule, t, k) if fast is not None else None
+            if quick is not None:
+                out[request.label][t] = quick
+                continue
+            wanted.append((t, k))
+            slots.append((request.label, t))
+    if not wanted:
+        return
+    for (label, t), selection in zip(slots, select_scoped(source, wanted, rule, scope_of, eligible)):
+        out[label][t] = selection
+
+
+class TaskChunkSource:
+    """A TensorSource over every task's prepared, masked delta, tensor by tensor, in chunks.
+
+    Names are ``chunk_name(task, key, chunk)`` in the order key, task, chunk, so the base of a tensor
+    is read once per pass and one task's delta is held at a time.
+    """
+
+    def __init__(self, inputs: InputSet, prepare: Any, params: Any, seed: int, progress: Progress | None) -> None:
+        self._inputs = inputs
+        self._prepare = prepare
+        self._params = params
+        self._seed = seed
+        self._progress = progress
+        self._index: dict[str, tuple[int, str, slice]] = {}
+        self._names: list[str] = []
+        for key in inputs.keys:
+            for t in range(inputs.num_tasks):
+                for c, sl in enumerate(chunk_slices(inputs.numel(key))):
+                    name = chunk_name(t, key, c)
+                    self._index[name] = (t, key, sl)
+                    self._names.append(name)
+        self._loaded: tuple[int, str] | None = None
+        self._base_key: str | None = None
+        self._base: torch.Tensor | None = None
+        self._delta: torch.Tensor | None = None
+        self._masks: dict[tuple[int, str], torch.Tensor | None] = {}
+        self._buffers = Buffers()  # dropped with the source once the statistics are known
+
+    def names(self) -> Sequence[str]:
+        return self._names
+
+    def dtype(self, name: str) -> torch.dtype:
+        return self._inputs.compute_dtype(self._index[name][1])
+
+    def numel(self, name: str) -> int:
+        sl = self._index[name][2]
+        return int(sl.stop - sl.start)
+
+    def values(self, name: str) -> torch.Tensor:
+        t, key, sl = self._index[name]
+        if self._loaded != (t, key):
+            self._load(t, key)
+        assert self._delta is not None  # set by _load
+        return self._delta[sl]
+
+    def eligible(self, name: str) -> torch.Tensor | None:
+        t, key, sl = self._index[name]
+        mask = self._mask(t, key)
+        return None if mask is None else mask[sl]
+
+    def _mask(self, t: int, key: str) -> torch.Tensor | None:
+        if (t, key) not in self._masks:
+            self._masks = {(t, key): self._inputs.read_mask(t, key)}  # keep one tensor's masks
+        return self._masks[(t, key)]
+
+    def _load(self, t: int, key: str) -> None:
+        inputs = self._inputs
+        if self._base_key != key:
+            self._base = inputs.read_base(key)
+            self._base_key = key
+            if self._progress:
+                self._progress(inputs.base_nbytes(key), 0)
+        assert self._base is not None
+        out = self._buffers.get("delta", inputs.numel(key), inputs.compute_dtype(key))
+        delta = inputs.read_delta(t, key, self._base, out)
+        mask = self._mask(t, key)
+        if mask is not None:
+            delta.mul_(mask)
+        if self._prepare is not None:
+            task = TaskTensor(key, t, inputs.shape(key), self._seed, mask)
+            delta = self._prepare(delta, task, self._params).reshape(-1)
+        self._delta, self._loaded = delta, (t, key)
+        if self._progress:
+            self._progress(inputs.task_nbytes(t, key), 1)
+
+
+def global_selections(
+    requests: Sequence[TopK], inputs: InputSet, prepare: Any, params: Any, seed: int,
+    progress: Progress | None = None,
+) -> dict[str, list[Selection]]:
+    """Global-scope selections of ``requests`` in shared streaming passes (one call per tie rule)."""
+    out: dict[str, list[Selection]] = {}
+    n_scope = sum(inputs.numel(k) for k in inputs.keys)
+    for rule in sorted({r.rule for r in requests}, key=lambda r: r.value):
+        group = [r for r in requests if r.rule is rule]
+        source = TaskChunkSource(inputs, prepare, params, seed, progress)
+        scope_of = {name: int(name.split("/", 1)[0]) for name in source.names()}
+        eligible = source.eligible if inputs.has_masks else None
+        sizes = scope_sizes(source, scope_of, eligible) if eligible is not None else {
+            t: n_scope for t in range(inputs.num_tasks)}
+        _select_group(group, inputs.num_tasks, n_scope, sizes, source, scope_of, eligible, out)
+    return out

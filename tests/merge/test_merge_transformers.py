@@ -1,0 +1,37 @@
+"""A merged Hugging Face folder loads in transformers (skipped when transformers is not installed)."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import pytest
+import torch
+
+from mergekit_dpt.io import open_checkpoint, save_file
+from mergekit_dpt.merge import write_merge
+
+
+@pytest.mark.slow
+def test_llama_folder_round_trip(tmp_path: Path) -> None:
+    transformers = pytest.importorskip("transformers")
+    config = transformers.LlamaConfig(hidden_size=32, intermediate_size=64, num_hidden_layers=2,
+                                      num_attention_heads=4, num_key_value_heads=4, vocab_size=100)
+    torch.manual_seed(0)
+    transformers.LlamaForCausalLM(config).save_pretrained(tmp_path / "base", safe_serialization=True)
+    with open_checkpoint(tmp_path / "base") as base:
+        weights = {k: base.get_tensor(k) for k in base.keys()}
+    for seed in (1, 2):
+        shutil.copytree(tmp_path / "base", tmp_path / f"ft{seed}")
+        gen = torch.Generator().manual_seed(seed)
+        save_file({k: v + 0.01 * torch.randn(v.shape, generator=gen) for k, v in weights.items()},
+                  tmp_path / f"ft{seed}" / "model.safetensors", {"format": "pt"})
+    write_merge("ties", tmp_path / "base", [tmp_path / "ft1", tmp_path / "ft2"], tmp_path / "merged",
+                max_shard_size="20KB", k=20, scope="tensor")
+    assert (tmp_path / "merged" / "config.json").is_file()
+    assert (tmp_path / "merged" / "model.safetensors.index.json").is_file()
+    model = transformers.LlamaForCausalLM.from_pretrained(tmp_path / "merged")
+    with open_checkpoint(tmp_path / "merged") as merged:
+        name = "model.layers.0.mlp.down_proj.weight"
+        assert torch.equal(model.state_dict()[name], merged.get_tensor(name))
+    assert model(torch.tensor([[1, 2, 3]])).logits.shape == (1, 3, 100)
