@@ -35,11 +35,20 @@ _LAZY: dict[str, str] = {
     "TieRule": "mergekit_dpt.select",
     "select_topk": "mergekit_dpt.select",
     "topk_mask": "mergekit_dpt.select",
+    "merge": "mergekit_dpt.merge",
+    "write_merge": "mergekit_dpt.merge",
+    "MergeResult": "mergekit_dpt.merge",
+    "MethodSpec": "mergekit_dpt.merge",
+    "register": "mergekit_dpt.merge",
+    "get_method": "mergekit_dpt.merge",
+    "learn_mask": "mergekit_dpt.merge.learned_mask",
 }
 
 if TYPE_CHECKING:
     from mergekit_dpt.analysis import AnalysisReport, GroupRules, analyze
     from mergekit_dpt.io import CheckpointWriter, open_checkpoint, save_file
+    from mergekit_dpt.merge import MergeResult, MethodSpec, get_method, merge, register, write_merge
+    from mergekit_dpt.merge.learned_mask import learn_mask
     from mergekit_dpt.select import TieRule, select_topk, topk_mask
     from mergekit_dpt.taskvector import TaskVector
     from mergekit_dpt.taskvector.extract import extract
@@ -65,7 +74,9 @@ __all__ = [
     "CheckpointWriter",
     "GroupRules",
     "KeyMismatchError",
+    "MergeResult",
     "MergekitDPTError",
+    "MethodSpec",
     "NonFiniteError",
     "ParameterError",
     "ShapeMismatchError",
@@ -74,8 +85,13 @@ __all__ = [
     "__version__",
     "analyze",
     "extract",
+    "get_method",
+    "learn_mask",
+    "merge",
     "open_checkpoint",
+    "register",
     "save_file",
     "select_topk",
     "topk_mask",
+    "write_merge",
 ]

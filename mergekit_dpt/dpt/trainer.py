@@ -1,0 +1,382 @@
+"""Disjoint Parameter Training (DPT paper, Algorithm 1) for any ``nn.Module`` and any per-task losses.
+
+Each task t trains its own copy f_t of the model, starting from Theta_0 (the model's weights when the
+trainer is built; the model itself is never modified). Every step, for each task in the step's order:
+the loss ``loss_t(f_t, batch_t)`` and its gradient; while the masks grow, the top-K_t coordinates of
+the scope by |grad| that no task owns yet join M_t for good (exact selection across the whole scope,
+ties broken by position); then an optimiser step confined to M_t: the gradient is zeroed outside M_t,
+and afterwards every coordinate outside M_t is reset to Theta_0 bit for bit, so no optimiser state
+(momentum, Adam moments, weight decay) can move it. Per-coordinate optimiser state is also zeroed when
+a coordinate joins M_t. Budgets, quotas, order and forced overlap: :mod:`mergekit_dpt.dpt.allocation`;
+the scope and the out-of-scope policy: :mod:`mergekit_dpt.dpt.scope`.
+
+    trainer = DPTTrainer(model, {"plan": plan_loss, "pred": pred_loss}, scope=r"^encoder\\.",
+                         lr={"plan": 5e-6, "pred": 2e-6})
+    result = trainer.fit({"plan": plan_loader, "pred": pred_loader}, epochs=100)
+    result.save("materials/")
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from mergekit_dpt.analysis.groups import GroupRules
+from mergekit_dpt.dpt import distributed as ddp
+from mergekit_dpt.dpt.allocation import Order, Schedule
+from mergekit_dpt.dpt.config import DPTConfig
+from mergekit_dpt.dpt.copies import OptimizerFactory, SchedulerFactory, TaskCopy, make_copies
+from mergekit_dpt.dpt.data import EpochBatches, Loaders, as_feeds, count_steps, move_to, set_epoch
+from mergekit_dpt.dpt.log import ProgressHandle, StepLog, progress_bar
+from mergekit_dpt.dpt.masks import MaskSet, reset_optimizer_state
+from mergekit_dpt.dpt.materials import DPTResult
+from mergekit_dpt.dpt.resume import check_resumable, state_tree, theta0_digest
+from mergekit_dpt.dpt.scope import Outside, ScopeSpec, describe_scope, plan_params
+from mergekit_dpt.dpt.state import capture_rng, read_state, restore_rng, write_state
+from mergekit_dpt.dpt.topk import Allocation, TopKAllocator
+from mergekit_dpt.errors import ParameterError
+
+LossFn = Callable[[nn.Module, Any], torch.Tensor]
+
+
+@dataclass(frozen=True)
+class StepInfo:
+    """What ``fit(on_step=...)`` receives after every step."""
+
+    step: int  # steps completed
+    epoch: int
+    phase: str  # "growth" or "frozen" (of the step just done)
+    losses: Mapping[str, float]
+    new: Mapping[str, int]  # coordinates each task received at this step
+
+
+class DPTTrainer:
+    """Disjoint Parameter Training of ``model`` on ``tasks`` (see the module docstring).
+
+    ``tasks`` maps task names to ``loss(model, batch) -> scalar tensor``; its order is the default
+    allocation order. ``optimizer(params, task)`` builds each copy's optimiser (default: Adam with
+    betas (0.9, 0.99), fused where available, and ``lr``, a float or a per-task mapping);
+    ``scheduler(optimizer, task)`` an optional LR scheduler stepped once per training step.
+    ``groups`` (``NAME=REGEX`` strings or :class:`GroupRules`) drive the per-group mask counts of the
+    log and are stored in the materials. ``device`` defaults to the model's device.
+    """
+
+    def __init__(
+        self,
+        model: nn.Module,
+        tasks: Mapping[str, LossFn],
+        *,
+        allocation: Mapping[str, float] | None = None,
+        scope: ScopeSpec = None,
+        outside: str | Outside = Outside.OWN,
+        growth_fraction: float = 0.5,
+        order: str | Order | Sequence[str] = Order.ALTERNATE,
+        forced_overlap: float = 0.0,
+        optimizer: OptimizerFactory | None = None,
+        lr: float | Mapping[str, float] = 1e-4,
+        scheduler: SchedulerFactory | None = None,
+        max_grad_norm: float | None = None,
+        groups: Sequence[str] | GroupRules | None = None,
+        device: str | torch.device | None = None,
+        seed: int | None = 0,
+        train_mode: bool = True,
+        progress: bool = True,
+        log_path: str | os.PathLike[str] | None = None,
+        log_every: int = 1,
+    ) -> None:
+        if not isinstance(model, nn.Module):
+            raise ParameterError(f"DPTTrainer needs an nn.Module, got {type(model).__name__}")
+        for name, fn in tasks.items():
+            if not callable(fn):
+                raise ParameterError(f"the loss of task {name!r} must be callable as loss(model, batch)")
+        self.cfg = DPTConfig.build(
+            list(tasks), allocation=allocation, growth_fraction=growth_fraction, order=order,
+            forced_overlap=forced_overlap, outside=outside, lr=lr, max_grad_norm=max_grad_norm, seed=seed,
+            train_mode=train_mode, log_every=log_every,
+        )
+        self.losses = dict(tasks)
+        self.device = torch.device(device) if device is not None else _device_of(model)
+        self.plan = plan_params(model, scope)
+        self.scope_description = describe_scope(scope)
+        self.rules = groups if isinstance(groups, GroupRules) or groups is None else GroupRules.from_strings(groups)
+        self._build(model, optimizer, scheduler)
+        self.log = StepLog(self.plan.scoped, self.rules, log_every, log_path)
+        self.log.enabled = ddp.is_main()
+        self.progress = progress and ddp.is_main()
+        self.schedule: Schedule | None = None
+        self.steps_per_epoch = 0
+        self.step = self.epoch = self.batch = 0
+        self._resumed: dict[str, Any] | None = None
+        self._resume_rng: tuple[Any, Any] | None = None
+        self._epoch_rng: Any = None
+
+    def _build(self, model: nn.Module, optimizer: OptimizerFactory | None, scheduler: SchedulerFactory | None) -> None:
+        """Theta_0, the masks, the task copies (broadcast from rank 0) and the allocator."""
+        self.base = _snapshot(model)
+        params = dict(model.named_parameters())
+        self.anchors = {n: self.base[n].to(self.device) for n in self.plan.scoped}  # no copy on the CPU
+        shapes = {n: params[n].shape for n in self.plan.scoped}
+        self.masks = MaskSet(self.cfg.tasks, shapes, self.device)
+        self.copies: dict[str, TaskCopy] = make_copies(
+            model, self.plan, self.cfg, self.masks, self.anchors, self.device, optimizer, scheduler
+        )
+        for c in self.copies.values():
+            ddp.broadcast_module(c.module)
+        self.allocator = TopKAllocator(self.plan.scoped, shapes, {n: params[n].dtype for n in self.plan.scoped})
+
+    # the public surface ---------------------------------------------------------------------------
+    @property
+    def models(self) -> dict[str, nn.Module]:
+        """The task copies f_t (trained in place by :meth:`fit`)."""
+        return {t: c.module for t, c in self.copies.items()}
+
+    def fit(
+        self,
+        loaders: Loaders,
+        epochs: int = 1,
+        *,
+        steps_per_epoch: int | None = None,
+        state_path: str | os.PathLike[str] | None = None,
+        state_every: int = 0,
+        resume: bool = True,
+        on_step: Callable[[StepInfo], None] | None = None,
+    ) -> DPTResult:
+        """Run DPT for ``epochs`` epochs and return the materials and masks.
+
+        ``loaders``: ``task -> iterable of batches`` or one iterable serving every task. With
+        ``state_path`` the full training state is written there atomically every ``state_every``
+        steps and at the end; with ``resume`` (default) an existing state there is loaded first, so
+        rerunning the same command after a crash continues where the last state left off.
+        """
+        if epochs < 1:
+            raise ParameterError(f"epochs must be >= 1, got {epochs}")
+        if state_every < 0:
+            raise ParameterError(f"state_every must be >= 0, got {state_every}")
+        feeds = as_feeds(loaders, self.cfg.tasks)
+        spe = count_steps(feeds, steps_per_epoch)
+        if state_path is not None and resume and self.step == 0 and self._resumed is None and Path(state_path).exists():
+            self.resume(state_path)
+        self._adopt(Schedule.build(
+            self.cfg.tasks, self.cfg.order, self.masks.scope_size, self.cfg.shares, epochs * spe,
+            self.cfg.growth_fraction, self.cfg.forced_overlap,
+        ), spe)
+        for c in self.copies.values():
+            c.module.train(self.cfg.train_mode)
+        total = epochs * spe
+        with progress_bar(self.progress, total, self.step, "DPT") as bar:
+            while self.step < total:
+                self._run_epoch(feeds, bar, state_path, state_every, on_step)
+        for c in self.copies.values():
+            c.module.eval()
+        if state_path is not None:
+            self.save_state(state_path)
+        return self.result()
+
+    def save_state(self, path: str | os.PathLike[str]) -> None:
+        """Write every copy, mask, optimiser/scheduler state, RNG state and counter (rank 0 writes)."""
+        tree = state_tree(self, ddp.gather_objects(capture_rng()), ddp.gather_objects(self._epoch_rng))
+        if ddp.is_main():
+            write_state(path, tree)
+        ddp.barrier()
+
+    def resume(self, path: str | os.PathLike[str]) -> int:
+        """Load a state written by :meth:`save_state`; the next :meth:`fit` continues from it."""
+        tree = read_state(path)
+        check_resumable(self, tree, path)
+        for task, c in self.copies.items():
+            c.module.load_state_dict(tree["copies"][task])
+            c.optimizer.load_state_dict(tree["optimizers"][task])
+            if c.scheduler is not None:
+                c.scheduler.load_state_dict(tree["schedulers"][task])
+        self.masks.load({t: {n: m.to(self.device) for n, m in tree["masks"][t].items()} for t in self.cfg.tasks})
+        self.allocator.hints = {str(k): float(v) for k, v in tree["hints"].items()}
+        self.log.restore(tree["log"])
+        self.step, self.epoch, self.batch = int(tree["step"]), int(tree["epoch"]), int(tree["batch"])
+        self._resumed = tree
+        me = ddp.rank()
+        self._resume_rng = (tree["epoch_rng"][me], tree["rng"][me])
+        return self.step
+
+    def result(self) -> DPTResult:
+        """The materials (full state dicts), masks, log and run record as they are now."""
+        return DPTResult(
+            tasks=self.cfg.tasks,
+            base=self.base,
+            materials={t: _cpu_state(c.module) for t, c in self.copies.items()},
+            masks={t: self.masks.cpu(t) for t in self.cfg.tasks},
+            models=self.models,
+            aliases=self.plan.aliases,
+            log=list(self.log.records),
+            record=self.record(),
+            rules=self.rules,
+        )
+
+    def record(self) -> dict[str, Any]:
+        """The run's metadata record (written into every output file)."""
+        return {
+            "config": self.cfg.to_json(),
+            "scope": self.scope_description,
+            "scope_params": list(self.plan.scoped),
+            "outside_params": list(self.plan.outside),
+            "schedule": self.schedule.to_json() if self.schedule else None,
+            "steps_per_epoch": self.steps_per_epoch,
+            "steps_done": self.step,
+            "mask_sizes": {t: self.masks.size(t) for t in self.cfg.tasks},
+            "world_size": ddp.world_size(),
+            "theta0_sha256": theta0_digest(self.anchors),
+        }
+
+    # the loop -------------------------------------------------------------------------------------
+    def _adopt(self, schedule: Schedule, spe: int) -> None:
+        if self._resumed is not None:
+            saved = self._resumed["schedule"], int(self._resumed["steps_per_epoch"])
+            if saved != (schedule.to_json(), spe):
+                raise ParameterError(
+                    f"the saved state belongs to a run with schedule {saved[0]} and {saved[1]} steps per "
+                    f"epoch, not {schedule.to_json()} and {spe}; call fit() with the same epochs and loaders"
+                )
+        elif self.schedule is not None and (self.schedule.to_json(), self.steps_per_epoch) != (schedule.to_json(), spe):
+            raise ParameterError(
+                "this trainer already ran with another schedule (epochs or steps per epoch); masks and "
+                "budgets belong to one schedule, so build a new DPTTrainer for another run"
+            )
+        elif self.step == 0 and self.cfg.seed is not None:
+            torch.manual_seed(self.cfg.seed)
+        self.schedule, self.steps_per_epoch = schedule, spe
+
+    def _run_epoch(
+        self, feeds: Mapping[str, Any], bar: ProgressHandle, state_path: str | os.PathLike[str] | None,
+        state_every: int, on_step: Callable[[StepInfo], None] | None,
+    ) -> None:
+        skip = self.batch
+        if self._resume_rng is not None and skip == 0:  # saved at an epoch boundary
+            restore_rng(self._resume_rng[1])
+            self._resume_rng = None
+        if self._resume_rng is not None:
+            self._epoch_rng = self._resume_rng[0]
+            restore_rng(self._epoch_rng)
+        else:
+            self._epoch_rng = capture_rng()
+        set_epoch(feeds, self.epoch)
+        batches = EpochBatches(feeds)
+        for index in range(self.steps_per_epoch):
+            got = batches.next(index)
+            if index < skip:
+                continue
+            if self._resume_rng is not None:  # replayed the epoch's batches up to the saved step
+                restore_rng(self._resume_rng[1])
+                self._resume_rng = None
+            info = self._train_step(got)
+            bar.step(info.phase, info.losses)
+            if state_path is not None and state_every and self.step % state_every == 0:
+                self.save_state(state_path)
+            if on_step is not None:
+                on_step(info)
+        self.epoch += 1
+        self.batch = 0
+
+    def _train_step(self, got: Mapping[str, Any]) -> StepInfo:
+        schedule = self.schedule
+        if schedule is None:
+            raise RuntimeError("_train_step before fit() built a schedule")
+        index = self.step
+        raw: dict[str, torch.Tensor] = {}
+        new: dict[str, int] = {}
+        for task in schedule.task_order(index):
+            quota = schedule.quota(task, index)
+            raw[task] = self._task_step(task, move_to(got[task], self.device), quota)
+            new[task] = quota
+        losses = dict(zip(self.cfg.tasks, ddp.mean_over_ranks([raw[t] for t in self.cfg.tasks])))
+        self.step += 1
+        self.batch += 1
+        if self.step == schedule.growth_steps:
+            self._check_budgets(schedule)
+        info = StepInfo(self.step, self.epoch, schedule.phase(index), losses, {t: new[t] for t in self.cfg.tasks})
+        if self.log.wants(self.step, schedule.growth_steps, schedule.total_steps):
+            self.log.add(self._record(info))
+        return info
+
+    def _task_step(self, task: str, batch: Any, quota: int) -> torch.Tensor:
+        c = self.copies[task]
+        c.optimizer.zero_grad(set_to_none=True)
+        loss = self.losses[task](c.module, batch)
+        if not isinstance(loss, torch.Tensor) or loss.numel() != 1 or not loss.requires_grad:
+            raise ParameterError(
+                f"the loss of task {task!r} must return a scalar tensor that requires grad (computed from "
+                f"the model it is given), got {type(loss).__name__}"
+            )
+        loss.backward()
+        ddp.average_gradients(c.trainable)
+        if quota:
+            self._allocate(c, quota)
+        c.masked.mask_gradients()
+        if self.cfg.max_grad_norm is not None:
+            torch.nn.utils.clip_grad_norm_(c.trainable, self.cfg.max_grad_norm)
+        c.optimizer.step()
+        if c.scheduler is not None:
+            c.scheduler.step()
+        c.masked.restore()
+        return loss.detach()
+
+    def _allocate(self, c: TaskCopy, quota: int) -> None:
+        schedule = self.schedule
+        if schedule is None:
+            raise RuntimeError("allocation before fit() built a schedule")
+        grads = {n: p.grad for n, p in c.scoped.items()}
+        forced = min(schedule.overlap_quota(quota), self.masks.owned_by_others_total(c.task))
+        if forced:
+            alloc = self.allocator.select(grads, forced, self.masks.owned_by_others(c.task), f"{c.task}/overlap")
+            self._grant(c, alloc, fresh=False)
+        rest = quota - forced
+        if rest > self.masks.unassigned_total():
+            raise RuntimeError(f"task {c.task!r} needs {rest} coordinates but only "
+                               f"{self.masks.unassigned_total()} are unassigned")
+        self._grant(c, self.allocator.select(grads, rest, self.masks.unassigned(), c.task), fresh=True)
+
+    def _grant(self, c: TaskCopy, alloc: Allocation, *, fresh: bool) -> None:
+        self.masks.add(c.task, alloc.index, fresh=fresh)
+        for name, index in alloc.index.items():
+            reset_optimizer_state(c.optimizer, c.scoped[name], index)
+
+    def _check_budgets(self, schedule: Schedule) -> None:
+        for task in self.cfg.tasks:
+            if self.masks.size(task) != schedule.budgets[task]:
+                raise RuntimeError(f"task {task!r} owns {self.masks.size(task)} coordinates at the end of growth, "
+                                   f"not its budget {schedule.budgets[task]}")
+
+    def _record(self, info: StepInfo) -> dict[str, Any]:
+        record: dict[str, Any] = {
+            "step": info.step, "epoch": info.epoch, "phase": info.phase, "loss": dict(info.losses),
+            "new": dict(info.new), "size": {t: self.masks.size(t) for t in self.cfg.tasks},
+        }
+        if info.phase == "growth":
+            record["groups"] = {t: self.log.group_counts(self.masks.counts[t]) for t in self.cfg.tasks}
+        return record
+
+
+def _cpu_state(module: nn.Module) -> dict[str, torch.Tensor]:
+    return {k: v.detach().cpu() for k, v in module.state_dict().items()}
+
+
+def _device_of(model: nn.Module) -> torch.device:
+    for tensor in model.parameters():
+        return tensor.device
+    return torch.device("cpu")
+
+
+def _snapshot(model: nn.Module) -> dict[str, torch.Tensor]:
+    """Theta_0: a CPU copy of the full state dict (the same on every rank)."""
+    base = {k: v.detach().to("cpu", copy=True) for k, v in model.state_dict().items()}
+    if ddp.is_distributed():
+        device = ddp.comm_device(_device_of(model))
+        for tensor in base.values():
+            moved = tensor.to(device)
+            torch.distributed.broadcast(moved, src=0)
+            tensor.copy_(moved.cpu())
+    return base
