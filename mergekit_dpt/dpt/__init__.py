@@ -16,10 +16,12 @@ from mergekit_dpt.dpt.log import read_log
 from mergekit_dpt.dpt.masks import load_mask_file, pack_bits, save_mask_file, unpack_bits
 from mergekit_dpt.dpt.materials import DPTResult
 from mergekit_dpt.dpt.mtl import CAGrad, MeanGrad, MTLResult, PCGrad, SumGrad, cagrad, mtl_train, pcgrad
+from mergekit_dpt.dpt.probe import AllocationProbe, probe_allocation
 from mergekit_dpt.dpt.scope import Outside
 from mergekit_dpt.dpt.trainer import DPTTrainer, StepInfo
 
 __all__ = [
+    "AllocationProbe",
     "CAGrad",
     "DPTResult",
     "DPTTrainer",
@@ -39,6 +41,7 @@ __all__ = [
     "mtl_train",
     "pack_bits",
     "pcgrad",
+    "probe_allocation",
     "read_log",
     "save_mask_file",
     "unpack_bits",

@@ -31,13 +31,14 @@ class DPTConfig:
     seed: int | None  # seeds torch's global RNG at the start of a fresh run
     train_mode: bool  # copies in train() mode while fitting (dropout on)
     log_every: int
+    auto_allocation: bool = False  # shares come from a gradient probe at the start of fit()
 
     @classmethod
     def build(
         cls,
         tasks: Sequence[str],
         *,
-        allocation: Mapping[str, float] | None,
+        allocation: Mapping[str, float] | str | None,
         growth_fraction: float,
         order: str | Order | Sequence[str],
         forced_overlap: float,
@@ -49,6 +50,9 @@ class DPTConfig:
         log_every: int,
     ) -> DPTConfig:
         names = _check_tasks(tasks)
+        auto = isinstance(allocation, str)
+        if auto and allocation != "auto":
+            raise ParameterError(f"allocation must be a mapping task -> share, None or 'auto', got {allocation!r}")
         rule, base_order = resolve_order(names, order)
         growth = exact(growth_fraction, "growth_fraction")
         if not 0 < growth <= 1:
@@ -62,7 +66,7 @@ class DPTConfig:
             raise ParameterError(f"log_every must be >= 1, got {log_every}")
         return cls(
             tasks=base_order,
-            shares=resolve_shares(names, allocation),
+            shares=resolve_shares(names, None if isinstance(allocation, str) else allocation),
             growth_fraction=growth,
             order=rule,
             forced_overlap=overlap,
@@ -72,12 +76,14 @@ class DPTConfig:
             seed=seed,
             train_mode=train_mode,
             log_every=log_every,
+            auto_allocation=auto,
         )
 
     def to_json(self) -> dict[str, Any]:
         return {
             "tasks": list(self.tasks),
             "allocation": {t: str(s) for t, s in self.shares.items()},
+            "auto_allocation": self.auto_allocation,
             "growth_fraction": str(self.growth_fraction),
             "order": self.order.value,
             "forced_overlap": str(self.forced_overlap),

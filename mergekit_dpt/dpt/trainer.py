@@ -8,7 +8,8 @@ ties broken by position); then an optimiser step confined to M_t: the gradient i
 and afterwards every coordinate outside M_t is reset to Theta_0 bit for bit, so no optimiser state
 (momentum, Adam moments, weight decay) can move it. Per-coordinate optimiser state is also zeroed when
 a coordinate joins M_t. Budgets, quotas, order and forced overlap: :mod:`mergekit_dpt.dpt.allocation`;
-the scope and the out-of-scope policy: :mod:`mergekit_dpt.dpt.scope`.
+the scope and the out-of-scope policy: :mod:`mergekit_dpt.dpt.scope`. ``allocation="auto"`` picks the
+shares from a gradient probe at Theta_0 before the first step (:mod:`mergekit_dpt.dpt.probe`).
 
     trainer = DPTTrainer(model, {"plan": plan_loss, "pred": pred_loss}, scope=r"^encoder\\.",
                          lr={"plan": 5e-6, "pred": 2e-6})
@@ -20,7 +21,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +37,7 @@ from mergekit_dpt.dpt.data import EpochBatches, Loaders, as_feeds, count_steps, 
 from mergekit_dpt.dpt.log import ProgressHandle, StepLog, progress_bar
 from mergekit_dpt.dpt.masks import MaskSet, reset_optimizer_state
 from mergekit_dpt.dpt.materials import DPTResult
+from mergekit_dpt.dpt.probe import AllocationProbe, probe_allocation
 from mergekit_dpt.dpt.resume import check_resumable, state_tree, theta0_digest
 from mergekit_dpt.dpt.scope import Outside, ScopeSpec, describe_scope, plan_params
 from mergekit_dpt.dpt.state import capture_rng, read_state, restore_rng, write_state
@@ -72,7 +74,7 @@ class DPTTrainer:
         model: nn.Module,
         tasks: Mapping[str, LossFn],
         *,
-        allocation: Mapping[str, float] | None = None,
+        allocation: Mapping[str, float] | str | None = None,
         scope: ScopeSpec = None,
         outside: str | Outside = Outside.OWN,
         growth_fraction: float = 0.5,
@@ -89,6 +91,7 @@ class DPTTrainer:
         progress: bool = True,
         log_path: str | os.PathLike[str] | None = None,
         log_every: int = 1,
+        probe_batches: int = 8,
     ) -> None:
         if not isinstance(model, nn.Module):
             raise ParameterError(f"DPTTrainer needs an nn.Module, got {type(model).__name__}")
@@ -115,6 +118,8 @@ class DPTTrainer:
         self._resumed: dict[str, Any] | None = None
         self._resume_rng: tuple[Any, Any] | None = None
         self._epoch_rng: Any = None
+        self.probe: AllocationProbe | None = None
+        self.probe_batches = probe_batches
 
     def _build(self, model: nn.Module, optimizer: OptimizerFactory | None, scheduler: SchedulerFactory | None) -> None:
         """Theta_0, the masks, the task copies (broadcast from rank 0) and the allocator."""
@@ -160,6 +165,8 @@ class DPTTrainer:
             raise ParameterError(f"state_every must be >= 0, got {state_every}")
         feeds = as_feeds(loaders, self.cfg.tasks)
         spe = count_steps(feeds, steps_per_epoch)
+        if self.cfg.auto_allocation and self.probe is None and self.step == 0:
+            self._probe_allocation(feeds)
         if state_path is not None and resume and self.step == 0 and self._resumed is None and Path(state_path).exists():
             self.resume(state_path)
         self._adopt(Schedule.build(
@@ -177,6 +184,14 @@ class DPTTrainer:
         if state_path is not None:
             self.save_state(state_path)
         return self.result()
+
+    def _probe_allocation(self, feeds: Mapping[str, Any]) -> None:
+        """``allocation="auto"``: shares from a gradient probe at Theta_0 (deterministic, RNG-neutral)."""
+        scoped = set(self.plan.scoped)
+        first = self.copies[self.cfg.tasks[0]].module  # still at Theta_0: fit() has not stepped yet
+        self.probe = probe_allocation(first, self.losses, feeds, scope=lambda n: n in scoped, device=self.device,
+                                      batches=self.probe_batches)
+        self.cfg = replace(self.cfg, shares=self.probe.shares)
 
     def save_state(self, path: str | os.PathLike[str]) -> None:
         """Write every copy, mask, optimiser/scheduler state, RNG state and counter (rank 0 writes)."""
@@ -230,6 +245,7 @@ class DPTTrainer:
             "mask_sizes": {t: self.masks.size(t) for t in self.cfg.tasks},
             "world_size": ddp.world_size(),
             "theta0_sha256": theta0_digest(self.anchors),
+            "allocation_probe": self.probe.to_json() if self.probe is not None else None,
         }
 
     # the loop -------------------------------------------------------------------------------------
