@@ -74,3 +74,13 @@ def test_trainer_auto_allocation_is_deterministic_and_recorded() -> None:
     assert sizes["dense"] > sizes["sparse"]
     with pytest.raises(ParameterError):
         DPTTrainer(model, tasks, allocation="automatic")
+
+
+def test_auto_allocation_resumes(tmp_path) -> None:
+    model, tasks, batches = _model_and_tasks()
+    state = tmp_path / "state.safetensors"
+    first = DPTTrainer(model, tasks, allocation="auto", lr=1e-2, progress=False, probe_batches=4)
+    done = first.fit(batches, epochs=2, state_path=state, state_every=3)
+    again = DPTTrainer(model, tasks, allocation="auto", lr=1e-2, progress=False, probe_batches=4)
+    resumed = again.fit(batches, epochs=2, state_path=state)  # probes the same shares, then resumes
+    assert all(torch.equal(done.materials[t][k], resumed.materials[t][k]) for t in done.tasks for k in done.materials[t])
