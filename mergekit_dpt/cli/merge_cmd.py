@@ -57,7 +57,12 @@ def _progress(quiet: bool) -> Iterator[Callable[[Any], None] | None]:
 @click.option("-o", "--output", type=click.Path(dir_okay=True),
               help="Output: a .safetensors file, or a folder (HF layout, sharded, with the base's config files).")
 @click.option("--recipe", type=click.Path(dir_okay=False), help="A TOML recipe, or a mergekit-style YAML config.")
-@click.option("--k", "k", metavar="PERCENT", help="Mask ratio K of top-K methods, in (0, 100] (or one per input).")
+@click.option("--k", "k", metavar="PERCENT",
+              help="Mask ratio K of top-K methods, in (0, 100] (or one per input), or 'auto' (see --score).")
+@click.option("--k-candidates", metavar="K1,K2,...", help="Candidates of --k auto.  [default: 1,2,5,10,20,40]")
+@click.option("--score", "score", metavar="MODULE:FUNCTION|motion",
+              help="--k auto: a callable(state_dict) -> float (lower is better), or 'motion' for the bundled "
+                   "motion model's validation error.")
 @click.option("--lambda", "lam", type=float, metavar="FLOAT", help="Scaling coefficient lambda.")
 @click.option("--weights", metavar="W1,W2,...", help="One weight per input (default 1 each).")
 @click.option("-p", "--param", "params", multiple=True, metavar="KEY=VALUE",
@@ -77,7 +82,8 @@ def _progress(quiet: bool) -> Iterator[Callable[[Any], None] | None]:
 @quiet_flag
 @click.option("--json", "as_json", is_flag=True, help="Print a JSON summary on stdout.")
 def merge(inputs: tuple[str, ...], method: str | None, base: str | None, output: str | None, recipe: str | None,
-          k: str | None, lam: float | None, weights: str | None, params: tuple[str, ...], masks: tuple[str, ...],
+          k: str | None, k_candidates: str | None, score: str | None, lam: float | None, weights: str | None,
+          params: tuple[str, ...], masks: tuple[str, ...],
           names: str | None, task_vectors: bool, seed: int | None, dtype: str | None, max_shard_size: str | None,
           include: str | None, exclude: str | None, allow_missing: bool, threads: int, quiet: bool,
           as_json: bool) -> None:
@@ -114,6 +120,12 @@ def merge(inputs: tuple[str, ...], method: str | None, base: str | None, output:
                "seed": seed or 0, "dtype": dtype or "same", "max_shard_size": max_shard_size}
     if not job["output"]:
         raise click.UsageError("give the output path with -o/--output")
+    auto = job["params"].get("k") == "auto"
+    if auto and score is None:
+        raise click.UsageError("--k auto needs --score MODULE:FUNCTION (or --score motion)")
+    if not auto and (score is not None or k_candidates is not None):
+        raise click.UsageError("--score and --k-candidates only go with --k auto")
+    job["auto"] = (score, k_candidates) if auto else None
     _run(job, task_vectors or job.pop("task_vectors", False), include or job.pop("include", None),
          exclude or job.pop("exclude", None), allow_missing or job.pop("allow_missing", False), quiet, as_json)
 
@@ -140,17 +152,40 @@ def _run(job: dict[str, Any], task_vectors: bool, include: str | None, exclude: 
          quiet: bool, as_json: bool) -> None:
     from mergekit_dpt.merge.api import merge as run_merge
 
+    chosen = None
+    if job.get("auto"):
+        chosen = _choose_k(job, task_vectors, include, exclude, allow_missing)
+        job["params"]["k"] = chosen.best
     result = run_merge(job["method"], job["base"], job["inputs"], names=job["names"], weights=job["weights"],
                        masks=job["masks"], seed=job["seed"], dtype=job["dtype"], task_vectors=task_vectors,
                        allow_missing=allow_missing, include=include, exclude=exclude, **job["params"])
     with _progress(quiet or as_json) as progress:
         summary = result.save(job["output"], max_shard_size=job["max_shard_size"], progress=progress)
     if as_json:
-        echo_json(summary.to_json())
+        payload = summary.to_json()
+        if chosen is not None:
+            payload["auto_k"] = chosen.to_json()
+        echo_json(payload)
         return
+    if chosen is not None:
+        ranked = ", ".join(f"K={k:g}%: {s:.4g}" for k, s in chosen.scores.items())
+        click.echo(f"--k auto chose K = {chosen.best:g}% (validation score, lower is better: {ranked})")
     click.echo(f"merged {summary.tensors_merged} tensors ({summary.num_params:,} parameters) with "
                f"{summary.method} into {summary.output[0] if len(summary.output) == 1 else job['output']} "
                f"in {summary.seconds:.2f} s")
     if summary.skipped:
         stderr_console().print(f"[yellow]copied {len(summary.skipped)} tensor(s) that not every input holds from "
                                f"the base (--allow-missing): {', '.join(summary.skipped[:8])}[/yellow]")
+
+
+def _choose_k(job: dict[str, Any], task_vectors: bool, include: str | None, exclude: str | None,
+              allow_missing: bool) -> Any:
+    from mergekit_dpt.merge.auto import choose_k, load_score
+
+    score_spec, candidates = job["auto"]
+    params = {k: v for k, v in job["params"].items() if k != "k"}
+    scorer = load_score(score_spec, job["base"], job["inputs"])
+    return choose_k(job["method"], job["base"], job["inputs"], scorer, candidates, names=job["names"],
+                    weights=job["weights"], masks=job["masks"], seed=job["seed"], dtype=job["dtype"],
+                    task_vectors=task_vectors, allow_missing=allow_missing, include=include, exclude=exclude,
+                    **params)
