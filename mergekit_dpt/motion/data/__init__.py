@@ -1,0 +1,1 @@
+"""Motion data: the sample layout and loader, the crowd simulator, ETH/UCY and Social-Transmotion readers."""

@@ -1,0 +1,227 @@
+"""A built-in crowd simulator: a robot ego crosses an area among pedestrians (social-force model).
+
+Vectorised over episodes with numpy and deterministic by seed, so every command runs on a fresh
+machine without downloads. People enter at an edge of a square area and walk to a point on the
+opposite edge, where they leave and a new person enters (a new ``generation`` of that slot, so a
+track never jumps). Each agent is pulled towards its goal at its preferred speed (relaxation time
+``relax``), pushed away from the others by an exponential, field-of-view weighted repulsion (Helbing
+& Molnar 1995) and, with ``walls``, off the two long walls of a corridor (then people enter at its
+two open ends only: a bidirectional flow; without walls, flows cross from all four edges). Pairs of
+pedestrians walk together (shared goal, a spring that keeps them close). Agent 0 is the robot,
+steered by the same model at its own speed: its future is the expert plan.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from mergekit_dpt.errors import ParameterError
+from mergekit_dpt.motion.data.samples import OBS_LEN, SEQ_LEN, MotionSamples, concat
+
+
+@dataclass(frozen=True)
+class CrowdSimConfig:
+    n_pedestrians: int = 16  # pedestrians in the area at any time (plus the robot)
+    room: float = 16.0  # side of the square area, centred on the origin (m)
+    walls: bool = True  # a corridor: walls at y = +-room/2 repel, people enter at x = +-room/2
+    group_fraction: float = 0.4  # share of pedestrians walking in pairs
+    steps: int = 45  # recorded steps per episode
+    warmup: int = 10  # steps simulated before recording starts
+    dt: float = 0.4  # recorded step (s)
+    substeps: int = 4  # integration substeps per recorded step
+    ped_speed: float = 1.2  # mean preferred pedestrian speed (m/s)
+    ped_speed_std: float = 0.2
+    robot_speed: float = 1.0  # the robot's preferred speed (m/s)
+    relax: float = 0.5  # relaxation time towards the desired velocity (s)
+    repulsion: float = 2.1  # strength of agent-agent repulsion (m/s^2)
+    repulsion_range: float = 0.3  # its length scale (m)
+    agent_radius: float = 0.3  # of every agent (m)
+    fov_weight: float = 0.35  # weight of agents behind, relative to 1 in front
+    wall_repulsion: float = 3.0  # (m/s^2)
+    wall_range: float = 0.2  # (m)
+    cohesion: float = 1.0  # spring constant pulling a pair together (1/s^2)
+    pair_distance: float = 0.8  # rest distance of a pair (m)
+    noise: float = 0.1  # std of a random force (m/s^2)
+    goal_tolerance: float = 0.5  # a goal counts as reached within this distance (m)
+    stride: int = 2  # steps between the starts of consecutive sample windows
+
+    def __post_init__(self) -> None:
+        if self.n_pedestrians < 1 or self.steps < SEQ_LEN or self.substeps < 1 or self.stride < 1:
+            raise ParameterError(
+                f"simulator needs n_pedestrians >= 1, steps >= {SEQ_LEN}, substeps >= 1, stride >= 1"
+            )
+        if not 0.0 <= self.group_fraction <= 1.0:
+            raise ParameterError(f"group_fraction={self.group_fraction} must lie in [0, 1]")
+        if self.room < 6.0:
+            raise ParameterError(f"room={self.room} m is too small (at least 6 m)")
+
+    @property
+    def windows_per_episode(self) -> int:
+        return (self.steps - SEQ_LEN) // self.stride + 1
+
+
+class _Crowd:
+    """The state of E episodes of M agents (agent 0 = the robot)."""
+
+    def __init__(self, cfg: CrowdSimConfig, n_episodes: int, rng: np.random.Generator) -> None:
+        self.cfg, self.rng = cfg, rng
+        E, M = n_episodes, cfg.n_pedestrians + 1
+        n_pairs = int(cfg.n_pedestrians * cfg.group_fraction) // 2
+        self.leader = np.arange(M)  # a pair (1 + 2k, 2 + 2k) shares the goal of its leader 1 + 2k
+        self.partner = np.arange(M)
+        for k in range(n_pairs):
+            a, b = 1 + 2 * k, 2 + 2 * k
+            self.leader[b], self.partner[a], self.partner[b] = a, b, a
+        self.follower = self.leader != np.arange(M)
+        speed = rng.normal(cfg.ped_speed, cfg.ped_speed_std, (E, M)).clip(0.5, 2.0)
+        speed[:, 0] = cfg.robot_speed
+        self.v0 = speed[:, self.leader]  # a pair walks at its leader's speed
+        self.pos = self._initial_positions(E, M)
+        self.vel = np.zeros((E, M, 2))
+        self.goal = self._spawn(E, M)[1]
+        self.gen = np.zeros((E, M), np.int64)  # bumped whenever a slot's person leaves and a new one enters
+
+    def _initial_positions(self, E: int, M: int) -> np.ndarray:
+        """Distinct cells of a 1.5 m grid, followers placed next to their leader."""
+        half = self.cfg.room / 2 - 1.0
+        ticks = np.arange(-half, half + 1e-9, 1.5)
+        grid = np.stack(np.meshgrid(ticks, ticks), -1).reshape(-1, 2)  # (G, 2)
+        if len(grid) < M:
+            raise ParameterError(f"room={self.cfg.room} m is too small for {M} agents")
+        cells = np.argsort(self.rng.random((E, len(grid))), axis=1)[:, :M]  # (E, M)
+        pos = grid[cells] + self.rng.uniform(-0.3, 0.3, (E, M, 2))
+        return self._place_followers(pos)
+
+    def _place_followers(self, pos: np.ndarray) -> np.ndarray:
+        E, M = pos.shape[:2]
+        angle = self.rng.uniform(0, 2 * np.pi, (E, M))
+        offset = self.cfg.pair_distance * np.stack([np.cos(angle), np.sin(angle)], -1)
+        f = self.follower
+        pos[:, f] = pos[:, self.leader[f]] + offset[:, f]
+        return pos
+
+    def _spawn(self, E: int, M: int) -> tuple[np.ndarray, np.ndarray]:
+        """Entry points on an edge and goals on the opposite edge, (E, M, 2) each."""
+        half = self.cfg.room / 2
+        axis = np.zeros((E, M), np.int64) if self.cfg.walls else self.rng.integers(0, 2, (E, M))
+        side = self.rng.choice([-1.0, 1.0], (E, M))
+        start = self.rng.uniform(-half + 1, half - 1, (E, M, 2))
+        goal = self.rng.uniform(-half + 1, half - 1, (E, M, 2))
+        np.put_along_axis(start, axis[..., None], (side * (half - 0.3))[..., None], 2)
+        np.put_along_axis(goal, axis[..., None], (-side * half)[..., None], 2)
+        return self._place_followers(start[:, self.leader]), goal[:, self.leader]
+
+    def step(self, h: float) -> None:
+        cfg = self.cfg
+        done = np.linalg.norm(self.goal - self.pos, axis=-1) < cfg.goal_tolerance  # (E, M)
+        done |= (np.abs(self.pos) > cfg.room / 2 + 0.5).any(axis=-1)
+        done = (done | done[:, self.partner])[:, self.leader]
+        if done.any():  # the person leaves; a new one enters at an edge
+            start, goal = self._spawn(*done.shape)
+            self.pos = np.where(done[..., None], start, self.pos)
+            self.goal = np.where(done[..., None], goal, self.goal)
+            heading = (goal - start) / np.linalg.norm(goal - start, axis=-1, keepdims=True)
+            self.vel = np.where(done[..., None], self.v0[..., None] * heading, self.vel)
+            self.gen += done
+        self.vel = self.vel + h * self._forces()
+        speed = np.linalg.norm(self.vel, axis=-1, keepdims=True)
+        cap = 1.3 * self.v0[..., None]
+        self.vel = np.where(speed > cap, self.vel * cap / np.maximum(speed, 1e-9), self.vel)
+        self.pos = self.pos + h * self.vel
+
+    def _forces(self) -> np.ndarray:
+        cfg, p = self.cfg, self.pos
+        to_goal = self.goal - p
+        e = to_goal / np.maximum(np.linalg.norm(to_goal, axis=-1, keepdims=True), 1e-6)  # (E, M, 2)
+        force = (self.v0[..., None] * e - self.vel) / cfg.relax
+        diff = p[:, :, None] - p[:, None]  # (E, M, M, 2): from agent j to agent i
+        dist = np.linalg.norm(diff, axis=-1)  # (E, M, M)
+        np.einsum("eii->ei", dist)[:] = np.inf  # no self-interaction
+        n = diff / np.maximum(dist, 1e-6)[..., None]
+        mag = cfg.repulsion * np.exp((2 * cfg.agent_radius - dist) / cfg.repulsion_range)
+        cos_phi = -np.einsum("eijc,eic->eij", n, e)  # 1 when j lies straight ahead of i
+        w = cfg.fov_weight + (1 - cfg.fov_weight) * (1 + cos_phi) / 2
+        force += np.einsum("eij,eijc->eic", mag * w, n)
+        if cfg.walls:  # the walls at y = +-room/2 push towards the centre line
+            for sign in (-1.0, 1.0):
+                gap = np.maximum(cfg.room / 2 - sign * p[..., 1], 1e-3)  # (E, M)
+                force[..., 1] -= sign * cfg.wall_repulsion * np.exp((cfg.agent_radius - gap) / cfg.wall_range)
+        to_partner = p[:, self.partner] - p  # zero for single walkers
+        d = np.linalg.norm(to_partner, axis=-1, keepdims=True)
+        stretch = np.maximum(d - cfg.pair_distance, 0.0)
+        force += cfg.cohesion * stretch * to_partner / np.maximum(d, 1e-6)
+        return np.asarray(force + self.rng.normal(0.0, cfg.noise, p.shape))
+
+
+def simulate(cfg: CrowdSimConfig, n_episodes: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Positions (E, steps, M, 2) and generations (E, steps, M) of ``n_episodes`` episodes; agent 0 is the
+    robot. A slot holds one person while its generation stays the same."""
+    crowd = _Crowd(cfg, n_episodes, rng)
+    h = cfg.dt / cfg.substeps
+    M = cfg.n_pedestrians + 1
+    pos = np.empty((n_episodes, cfg.steps, M, 2), np.float32)
+    gen = np.empty((n_episodes, cfg.steps, M), np.int64)
+    for t in range(cfg.warmup + cfg.steps):
+        for _ in range(cfg.substeps):
+            crowd.step(h)
+        if t >= cfg.warmup:
+            pos[:, t - cfg.warmup], gen[:, t - cfg.warmup] = crowd.pos, crowd.gen
+    return pos, gen
+
+
+def simulate_samples(
+    n_samples: int,
+    seed: int,
+    cfg: CrowdSimConfig | None = None,
+    radius: float = 6.0,
+    max_neighbours: int = 16,
+) -> MotionSamples:
+    """``n_samples`` robot-ego samples (9 observed + 12 future steps) from fresh episodes.
+
+    A window counts if the robot is the same person for all its steps; neighbours are the people
+    present at every observed step within ``radius`` of the robot while observed, nearest first.
+    """
+    cfg = cfg or CrowdSimConfig()
+    if n_samples < 1:
+        raise ParameterError(f"n_samples must be positive, got {n_samples}")
+    rng = np.random.default_rng(seed)
+    parts: list[MotionSamples] = []
+    total, episodes = 0, 0
+    per_episode = 0.5 * cfg.windows_per_episode  # a first guess of the windows an episode yields
+    while total < n_samples:
+        n_ep = max(8, int(1.15 * (n_samples - total) / max(per_episode, 0.5)) + 1)
+        part = _windows(*simulate(cfg, n_ep, rng), cfg, radius, max_neighbours, episodes)
+        per_episode = len(part) / n_ep
+        parts.append(part)
+        total, episodes = total + len(part), episodes + n_ep
+    out = parts[0] if len(parts) == 1 else concat(parts)
+    return out.subset(np.arange(n_samples))
+
+
+def _windows(pos: np.ndarray, gen: np.ndarray, cfg: CrowdSimConfig, radius: float, max_neighbours: int,
+             first_episode: int) -> MotionSamples:
+    starts = np.arange(cfg.windows_per_episode) * cfg.stride
+    steps = starts[:, None] + np.arange(SEQ_LEN)  # (W, T)
+    win, g = pos[:, steps], gen[:, steps]  # (E, W, T, M, 2), (E, W, T, M)
+    E, W = win.shape[:2]
+    win, g = win.reshape(E * W, *win.shape[2:]), g.reshape(E * W, *g.shape[2:])  # (S, T, M, ...)
+    same = g == g[:, OBS_LEN - 1 : OBS_LEN]  # (S, T, M): the person seen at the last observed step
+    keep = same[:, :, 0].all(axis=1)  # the robot is one person throughout
+    win, same = win[keep], same[keep]
+    ep, w = np.divmod(np.flatnonzero(keep), W)
+    rel = win - win[:, OBS_LEN - 1, 0][:, None, None]  # (S, T, M, 2) robot-centred
+    dist = np.linalg.norm(rel[:, :OBS_LEN], axis=-1)  # (S, To, M)
+    close = (dist[:, :, 1:].min(axis=1) < radius) & same[:, :OBS_LEN, 1:].all(axis=1)  # (S, M-1)
+    key = np.where(close, dist[:, -1, 1:], np.inf)
+    A = 1 + min(max_neighbours, cfg.n_pedestrians)
+    order = 1 + np.argsort(key, axis=1, kind="stable")[:, : A - 1]  # (S, A-1) nearest first
+    agents = np.concatenate([np.zeros((len(win), 1), np.int64), order], axis=1)  # (S, A)
+    ok = np.concatenate([np.ones((len(win), 1), bool), np.take_along_axis(close, order - 1, 1)], 1)
+    traj = np.take_along_axis(rel, agents[:, None, :, None], axis=2).transpose(0, 2, 1, 3)  # (S, A, T, 2)
+    valid = np.take_along_axis(same, agents[:, None], axis=2).transpose(0, 2, 1) & ok[:, :, None]  # (S, A, T)
+    meta = np.stack([first_episode + ep, starts[w], np.zeros_like(ep)], 1).astype(np.int64)
+    origin = win[:, OBS_LEN - 1, 0].astype(np.float64)
+    return MotionSamples((traj * valid[..., None]).astype(np.float32), valid, origin, meta)
+

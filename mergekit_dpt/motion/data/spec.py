@@ -1,0 +1,207 @@
+"""Data specs (``synthetic``, ``eth_ucy:PATH``, ``jrdb:PATH``, ``jta:PATH``), built splits and their cache.
+
+``load_splits(spec, cache_dir)`` returns the train / val / test samples of a spec. With a cache
+folder, built samples are stored there as npz files named by a hash of the spec, the builder
+version and the content of every source file, so a changed file or option rebuilds them.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import asdict, dataclass, fields, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mergekit_dpt.errors import DataError
+from mergekit_dpt.motion.data import eth_ucy, ndjson
+from mergekit_dpt.motion.data.samples import MotionLoader, MotionSamples
+from mergekit_dpt.motion.data.simulator import CrowdSimConfig, simulate_samples
+
+KINDS = ("synthetic", "eth_ucy", "jrdb", "jta")
+SPLITS = ("train", "val", "test")
+BUILDER_VERSION = 1  # bump when a builder's output changes: old cache entries are then ignored
+SYNTHETIC_OPTIONS = {"n": int, "peds": int, "walls": int, "seed": int}
+
+
+@dataclass(frozen=True)
+class DataSpec:
+    kind: str  # one of KINDS
+    path: str | None = None  # the data folder (real data only)
+    fold: str | None = None  # eth_ucy: the held-out fold (eth, hotel, univ, zara1, zara2) or scene
+    eth_source: str = "2p5fps"  # eth_ucy: "2p5fps" (true 0.4 s ETH file, default) or "sgan"
+    stride: int = 1  # windows of the train and val splits start every stride steps (test: every step)
+    max_neighbours: int = 16  # neighbour slots per sample (agents = 1 + max_neighbours at most)
+    radius: float = 6.0  # neighbours come this close to the ego while observed (m)
+    n: int = 10_000  # synthetic: samples over all splits (80 / 10 / 10, from separate episodes)
+    peds: int = 16  # synthetic: pedestrians in the area (besides the robot)
+    walls: bool = True  # synthetic: the room's walls repel
+    seed: int = 0  # synthetic: the simulator's seed
+
+    @property
+    def cues(self) -> tuple[str, ...]:
+        """The optional modalities this data provides (the model config's ``cues``)."""
+        return ndjson.format_cues(self.kind) if self.kind in ndjson.FORMATS else ()
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, raw: dict[str, Any]) -> DataSpec:
+        known = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in raw.items() if k in known})
+
+    def describe(self) -> str:
+        if self.kind == "synthetic":
+            return f"synthetic:n={self.n},peds={self.peds},walls={int(self.walls)},seed={self.seed}"
+        fold = f" fold={self.fold}" if self.fold else ""
+        return f"{self.kind}:{self.path}{fold}"
+
+
+def parse_data_spec(text: str, **options: Any) -> DataSpec:
+    """``synthetic``, ``synthetic:N``, ``synthetic:n=N,peds=P,walls=0|1,seed=S``, ``eth_ucy:PATH``,
+    ``jrdb:PATH`` or ``jta:PATH``; ``options`` set the other :class:`DataSpec` fields."""
+    kind, _, rest = text.partition(":")
+    if kind not in KINDS:
+        raise DataError(f"unknown data spec {text!r}; expected one of synthetic[:N], eth_ucy:PATH, jrdb:PATH, jta:PATH")
+    values: dict[str, Any] = {k: v for k, v in options.items() if v is not None}
+    if kind == "synthetic":
+        values |= _synthetic_options(rest)
+    else:
+        if not rest:
+            raise DataError(f"data spec {text!r} needs a path: {kind}:PATH")
+        path = Path(rest).expanduser()
+        if not path.is_dir():
+            raise DataError(f"{kind} data folder {path} not found (from --data {text!r})")
+        values["path"] = str(path.resolve())
+    if kind == "eth_ucy" and not values.get("fold"):
+        raise DataError(f"eth_ucy data needs a held-out fold: --fold one of {sorted(eth_ucy.FOLDS)}")
+    spec = DataSpec(kind=kind, **values)
+    if spec.stride < 1 or spec.max_neighbours < 0 or spec.n < 10 or spec.peds < 1:
+        raise DataError(f"bad data options in {spec}: stride >= 1, max_neighbours >= 0, n >= 10, peds >= 1")
+    return spec
+
+
+def _synthetic_options(rest: str) -> dict[str, Any]:
+    if not rest:
+        return {}
+    if rest.isdigit():
+        return {"n": int(rest)}
+    out: dict[str, Any] = {}
+    for item in rest.split(","):
+        key, eq, value = item.partition("=")
+        if not eq or key not in SYNTHETIC_OPTIONS:
+            raise DataError(f"bad synthetic option {item!r}; known: {sorted(SYNTHETIC_OPTIONS)} as key=value")
+        try:
+            out[key] = SYNTHETIC_OPTIONS[key](value)
+        except ValueError as exc:
+            raise DataError(f"synthetic option {key}={value!r} is not an integer") from exc
+    if "walls" in out:
+        out["walls"] = bool(out["walls"])
+    return out
+
+
+def default_cache_dir() -> Path:
+    """``$MERGEKIT_DPT_CACHE`` or ``~/.cache/mergekit_dpt/motion`` (the CLI's default)."""
+    env = os.environ.get("MERGEKIT_DPT_CACHE")
+    return Path(env) if env else Path.home() / ".cache" / "mergekit_dpt" / "motion"
+
+
+def load_splits(spec: DataSpec, cache_dir: Path | None = None) -> dict[str, MotionSamples]:
+    """The train, val and test samples of ``spec``, read from or written to ``cache_dir`` if given."""
+    if cache_dir is None:
+        return _build(spec)
+    key = _cache_key(spec)
+    paths = {s: Path(cache_dir) / f"{spec.kind}-{key}-{s}.npz" for s in SPLITS}
+    if all(p.is_file() for p in paths.values()):
+        return {s: MotionSamples.load(p) for s, p in paths.items()}
+    splits = _build(spec)
+    Path(cache_dir).mkdir(parents=True, exist_ok=True)
+    for s, p in paths.items():
+        tmp = p.with_name(p.name + f".{os.getpid()}.tmp.npz")
+        splits[s].save(tmp)
+        tmp.replace(p)
+    return splits
+
+
+def _build(spec: DataSpec) -> dict[str, MotionSamples]:
+    if spec.kind == "synthetic":
+        cfg = CrowdSimConfig(n_pedestrians=spec.peds, walls=spec.walls)
+        sizes = {"train": spec.n - 2 * (spec.n // 10), "val": spec.n // 10, "test": spec.n // 10}
+        return {
+            s: simulate_samples(sizes[s], _split_seed(spec.seed, i), cfg, spec.radius, spec.max_neighbours)
+            for i, s in enumerate(SPLITS)
+        }
+    root = Path(spec.path or "")
+    if spec.kind == "eth_ucy":
+        sources = eth_ucy.fold_sources(root, spec.fold or "", spec.eth_source)
+        out = {
+            s: eth_ucy.load_split(sources[s], stride=1 if s == "test" else spec.stride, radius=spec.radius,
+                                  max_neighbours=spec.max_neighbours)
+            for s in SPLITS
+        }
+    else:
+        out = {s: ndjson.load_split(root, s, spec.kind, spec.radius, spec.max_neighbours) for s in SPLITS}
+        out["train"] = out["train"].subset(np.arange(0, len(out["train"]), spec.stride))
+    for s, samples in out.items():
+        if len(samples) == 0:
+            raise DataError(f"{spec.describe()}: the {s} split has no samples")
+    return out
+
+
+def _split_seed(seed: int, split: int) -> int:
+    return int(np.random.SeedSequence([seed, split]).generate_state(1)[0])
+
+
+def _cache_key(spec: DataSpec) -> str:
+    record: dict[str, Any] = {"spec": spec.to_dict(), "version": BUILDER_VERSION, "files": []}
+    if spec.path:
+        for f in sorted(Path(spec.path).rglob("*")):
+            if f.is_file() and f.suffix in (".txt", ".ndjson"):
+                record["files"].append([str(f.relative_to(spec.path)), _file_digest(f)])
+    return hashlib.sha256(json.dumps(record, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _file_digest(path: Path, chunk: int = 1 << 16) -> str:
+    """Size, modification time and the first and last 64 KiB: cheap even for large ndjson files."""
+    st = path.stat()
+    h = hashlib.sha256(f"{st.st_size}:{st.st_mtime_ns}".encode())
+    with open(path, "rb") as fh:
+        h.update(fh.read(chunk))
+        if st.st_size > chunk:
+            fh.seek(max(st.st_size - chunk, chunk))
+            h.update(fh.read(chunk))
+    return h.hexdigest()
+
+
+@dataclass(frozen=True)
+class Loaders:
+    train: MotionLoader
+    val: MotionLoader
+    test: MotionLoader
+
+
+def build_loaders(
+    spec: DataSpec,
+    batch_size: int = 64,
+    *,
+    seed: int = 0,
+    cache_dir: Path | None = None,
+    rotate: bool = True,
+    device: str = "cpu",
+) -> Loaders:
+    """Loaders of a spec's splits: train shuffled (and rotated) from ``seed``; val and test in order."""
+    splits = load_splits(spec, cache_dir)
+    return Loaders(
+        MotionLoader(splits["train"], batch_size, shuffle=True, rotate=rotate, seed=seed, device=device),
+        MotionLoader(splits["val"], batch_size, device=device),
+        MotionLoader(splits["test"], batch_size, device=device),
+    )
+
+
+def with_options(spec: DataSpec, **changes: Any) -> DataSpec:
+    """``spec`` with some fields replaced (``None`` values are ignored)."""
+    return replace(spec, **{k: v for k, v in changes.items() if v is not None})
