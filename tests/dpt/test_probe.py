@@ -83,4 +83,5 @@ def test_auto_allocation_resumes(tmp_path) -> None:
     done = first.fit(batches, epochs=2, state_path=state, state_every=3)
     again = DPTTrainer(model, tasks, allocation="auto", lr=1e-2, progress=False, probe_batches=4)
     resumed = again.fit(batches, epochs=2, state_path=state)  # probes the same shares, then resumes
-    assert all(torch.equal(done.materials[t][k], resumed.materials[t][k]) for t in done.tasks for k in done.materials[t])
+    assert all(torch.equal(done.materials[t][k], resumed.materials[t][k])
+               for t in done.tasks for k in done.materials[t])
