@@ -60,13 +60,16 @@ def analyze(
     task_vectors: bool = False,
     progress: Progress | None = None,
     method: str = "auto",
+    zeros_active: bool = False,
 ) -> AnalysisReport:
     """Skill-conflict analysis of two or more task vectors (or fine-tuned checkpoints with ``base``).
 
     Returns an :class:`~mergekit_dpt.analysis.report.AnalysisReport` with Overlap(K) for every K,
     per-group category counts, pairwise overlaps with sign agreement, and cosine similarities.
     ``method``: ``"auto"`` (two streaming passes when the threshold buckets are small, else three),
-    ``"fused"`` or ``"three_pass"`` (the results are identical).
+    ``"fused"`` or ``"three_pass"`` (the results are identical). A coordinate a task left at exactly
+    zero is never active unless ``zeros_active`` (so a mask may hold fewer than k coordinates when K
+    exceeds the task's non-zero share, as for DPT materials).
     """
     if len(inputs) < 2:
         raise ParameterError("analyze needs at least two task vectors (or fine-tuned checkpoints with --base)")
@@ -83,7 +86,8 @@ def analyze(
     sizes = scope_sizes(sources[0], scope_of)
     fused = None
     if scope != "tensor" and method in ("auto", "fused"):
-        fused = fused_counts(sources, loaded.keys, group_of, scope_of, sizes, percents, tie_rule, progress)
+        fused = fused_counts(sources, loaded.keys, group_of, scope_of, sizes, percents, tie_rule, progress,
+                             zeros_active)
     if fused is None and method == "fused":
         raise ParameterError("the two-pass analysis cannot run on these inputs (too many ties in a threshold "
                              "bucket, too many tasks, or the per-tensor scope); use method='auto'")
@@ -93,7 +97,8 @@ def analyze(
         counts, thresholds = fused
     else:
         selections = thresholds_for(sources, percents, scope, scope_of, sizes, tie_rule)
-        counts = count_masks(sources, loaded.keys, group_of, scope_of, percents, selections, tie_rule, progress)
+        counts = count_masks(sources, loaded.keys, group_of, scope_of, percents, selections, tie_rule, progress,
+                             zeros_active)
         thresholds = selection_thresholds(selections)
     tasks = [v.name for v in loaded.vectors]
     cos, norms = cosine_matrix(counts.dots)
@@ -109,6 +114,7 @@ def analyze(
         norms=dict(zip(tasks, norms)),
         skipped=loaded.skipped,
         inputs=[v.label for v in loaded.vectors],
+        zeros_active=zeros_active,
     )
 
 

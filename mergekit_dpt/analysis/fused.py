@@ -51,8 +51,12 @@ class _Aside:
 
 
 def plan_task(hists: Mapping[int, torch.Tensor], sizes: Mapping[int, int], percents: Sequence[float],
-              rule: TieRule) -> _Plan | None:
-    """Lookup tables of one task; None when its threshold buckets are too full."""
+              rule: TieRule, zeros_active: bool = False) -> _Plan | None:
+    """Lookup tables of one task; None when its threshold buckets are too full.
+
+    Also None when zeros must stay inactive but a mask reaches into the lowest bucket (which holds the
+    zeros): the three-pass path then excludes them exactly.
+    """
     luts: dict[int, torch.Tensor] = {}
     buckets: dict[int, list[int | None]] = {}
     ranks: dict[int, list[tuple[int, int, int]]] = {}
@@ -66,12 +70,16 @@ def plan_task(hists: Mapping[int, torch.Tensor], sizes: Mapping[int, int], perce
             rank = requested_rank(k, sizes[scope], rule)
             everything = rank is None and rule is TieRule.TIES_REFERENCE and k >= sizes[scope] > 0
             keep_all[scope].append(everything)
+            if everything and not zeros_active:
+                return None
             if rank is None:
                 buckets[scope].append(None)
                 ranks[scope].append((k, 0, 0))
                 codes += 2 if everything else 0
                 continue
             bucket, above, within = locate_rank(counts, rank)
+            if bucket == 0 and not zeros_active:
+                return None
             population += int(counts[bucket])
             buckets[scope].append(bucket)
             ranks[scope].append((k, above, within))
@@ -92,6 +100,7 @@ def fused_counts(
     percents: Sequence[float],
     rule: TieRule,
     progress: Progress | None = None,
+    zeros_active: bool = False,
 ) -> tuple[_Counts, list[dict[int, list[float | None]]]] | None:
     """Counts and exact thresholds (per task: scope -> per K) in two passes, or None to fall back."""
     num_tasks, num_k = len(sources), len(percents)
@@ -101,7 +110,7 @@ def fused_counts(
     plans, kdtypes = [], []
     for src in sources:
         hists, kdtype = top_histograms(src, scope_of)
-        plan = plan_task(hists, sizes, percents, rule)
+        plan = plan_task(hists, sizes, percents, rule, zeros_active)
         if plan is None:
             return None
         plans.append(plan)

@@ -94,6 +94,7 @@ def count_masks(
     selections: list[list[dict[int, Selection]]] | None,
     rule: TieRule,
     progress: Progress | None = None,
+    zeros_active: bool = False,
 ) -> _Counts:
     """The counting pass: one read of every tensor of every task."""
     num_tasks, num_k = len(sources), len(percents)
@@ -114,7 +115,8 @@ def count_masks(
         negative = [torch.lt(v, 0, out=work.get(f"neg{t}", n, torch.bool)) for t, v in enumerate(values)]
         for c, chunk in enumerate(chunks):
             base = len(chunk) + 1
-            levels = [_levels(name, keys[t], [sels[t][i] for i in chunk], work, t) for t in range(num_tasks)]
+            levels = [_levels(name, keys[t], [sels[t][i] for i in chunk], work, t, zeros_active)
+                      for t in range(num_tasks)]
             for p, (a, b) in enumerate(pairs):
                 same = torch.eq(negative[a], negative[b], out=work.get("same", n, torch.bool))
                 hist = _pair_hist(levels[a], levels[b], same, base, work)
@@ -146,13 +148,21 @@ def _selections_of(
     return [select_ranks(MappingSource({name: v}), counts, rule) for v in values]
 
 
-def _levels(name: str, keys: torch.Tensor, sels: Sequence[Selection], work: _Work, task: int) -> torch.Tensor:
-    """How many of the (nested) masks hold each coordinate, as uint8."""
+def _levels(name: str, keys: torch.Tensor, sels: Sequence[Selection], work: _Work, task: int,
+            zeros_active: bool = False) -> torch.Tensor:
+    """How many of the (nested) masks hold each coordinate, as uint8.
+
+    Unless ``zeros_active``, a coordinate the task left at exactly zero is never active, even when the
+    top-K% reaches below the task's non-zero coordinates (then the mask is every non-zero one).
+    """
     n = keys.numel()
     level = work.get(f"level{task}", n, torch.uint8).zero_()
     mask = work.get("mask", n, torch.bool)
     for sel in sels:
-        level += sel.mask_keys(name, keys, out=mask)
+        got = sel.mask_keys(name, keys, out=mask)
+        if not zeros_active and (sel.keep_all or sel.threshold_key == 0):
+            got &= keys > 0
+        level += got
     return level
 
 

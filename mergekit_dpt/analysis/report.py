@@ -115,6 +115,7 @@ class AnalysisReport:
     norms: dict[str, float]
     skipped: list[str] = field(default_factory=list)  # tensors left out by --allow-missing
     inputs: list[str] = field(default_factory=list)
+    zeros_active: bool = False  # whether coordinates left at exactly zero can be active
 
     def result(self, k: float) -> KResult:
         for r in self.results:
@@ -131,6 +132,7 @@ class AnalysisReport:
             "num_params": self.num_params,
             "scope": self.scope,
             "rule": self.rule,
+            "zeros_active": self.zeros_active,
             "group_source": self.group_source,
             "group_order": list(self.group_order),
             "inputs": list(self.inputs),

@@ -19,6 +19,8 @@ from mergekit_dpt.cli.common import allow_flags, echo_json, include_exclude, pro
 @click.option("--group", "groups", multiple=True, metavar="NAME=REGEX",
               help="Layer-group rule, repeatable, first match wins; unmatched tensors go to 'other'.")
 @click.option("--names", metavar="A,B,...", help="Task names (default: the file names).")
+@click.option("--count-zeros", is_flag=True,
+              help="Let coordinates a task left at exactly zero be active when K exceeds its non-zero share.")
 @click.option("--task-vectors", is_flag=True, help="Treat inputs as task vectors even without our metadata.")
 @include_exclude
 @allow_flags
@@ -33,6 +35,7 @@ def analyze(
     rule: str,
     groups: tuple[str, ...],
     names: str | None,
+    count_zeros: bool,
     task_vectors: bool,
     include: str | None,
     exclude: str | None,
@@ -67,6 +70,7 @@ def analyze(
             list(inputs), base=base, names=task_names, k=percents, scope=scope, rule=rule, groups=list(groups),
             include=include, exclude=exclude, allow_missing=allow_missing, allow_nonfinite=allow_nonfinite,
             task_vectors=task_vectors, progress=lambda stage, done, total: update(done, total, stage),
+            zeros_active=count_zeros,
         )
     if plot is not None:
         from mergekit_dpt.analysis.plot import plot_report

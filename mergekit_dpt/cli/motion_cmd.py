@@ -170,6 +170,55 @@ def evaluate_cmd(models: tuple[Path, ...], split: str, batch_size: int, device: 
         _print_table(rows, split)
 
 
+@motion.command("dpt")
+@data_options
+@click.option("--base", type=click.Path(exists=True, dir_okay=False, path_type=Path), required=True,
+              help="The pretrained checkpoint (Theta_0).")
+@click.option("-o", "--output", type=click.Path(file_okay=False, path_type=Path), required=True,
+              help="Folder for base/plan/pred materials, plan/pred mask files, run.json and log.jsonl.")
+@click.option("--allocation", default="50:50", show_default=True, metavar="PLAN:PRED|auto",
+              help="Share of the encoder each task may own (normalised), or 'auto' (a gradient probe decides).")
+@click.option("--growth", default="1:1", show_default=True, metavar="GROWTH:FROZEN",
+              help="Steps with growing masks vs steps with fixed masks (the paper tries 1:3, 1:1, 3:1).")
+@click.option("--forced-overlap", type=click.FloatRange(min=0, max=1, max_open=True), default=0.0,
+              show_default=True, help="Share of each new allocation drawn from the other task's mask.")
+@click.option("--lr-plan", type=click.FloatRange(min=0, min_open=True), default=None,
+              help="Learning rate of the plan copy (default: --lr).")
+@click.option("--lr-pred", type=click.FloatRange(min=0, min_open=True), default=None,
+              help="Learning rate of the pred copy (default: --lr).")
+@click.option("--lambda-col", type=click.FloatRange(min=0), default=0.1, show_default=True,
+              help="Weight of the plan task's collision regret.")
+@click.option("--state", "state_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Resumable training state (written every 50 steps; rerun to continue after a crash).")
+@train_options(default_epochs=2, default_lr=1e-4)
+def dpt_cmd(base: Path, output: Path, allocation: str, growth: str, forced_overlap: float, lr_plan: float | None,
+            lr_pred: float | None, lambda_col: float, state_path: Path | None, **opts: Any) -> None:
+    """Disjoint Parameter Training: plan and pred materials that own disjoint encoder coordinates."""
+    from mergekit_dpt.motion.dpt_stage import dpt_materials, parse_growth, parse_ratio
+    from mergekit_dpt.motion.pipeline import check_device, spec_of
+
+    _use_threads(opts["threads"])
+    spec = _spec(opts, required=False) or spec_of(base)
+    rates = {"plan": lr_plan or opts["lr"], "pred": lr_pred or opts["lr"]}
+    summary = dpt_materials(
+        base, output, spec, allocation=parse_ratio(allocation), growth=parse_growth(growth), epochs=opts["epochs"],
+        lr=rates, batch_size=opts["batch_size"], forced_overlap=forced_overlap, lam=lambda_col, seed=opts["seed"],
+        device=check_device(opts["device"]), cache_dir=_cache(opts), rotate=not opts["no_rotate"],
+        progress=not opts["as_json"], state_path=state_path,
+    )
+    if opts["as_json"]:
+        click.echo(json.dumps(summary.to_dict(), indent=2))
+        return
+    click.echo(f"dpt: wrote {summary.output}/ (plan, pred materials and masks, run.json, log.jsonl)")
+    share = ", ".join(f"{t} {summary.mask_sizes[t]:,} ({100 * summary.mask_sizes[t] / max(summary.scope_size, 1):.1f}%)"
+                      for t in summary.mask_sizes)
+    click.echo(f"  encoder scope {summary.scope_size:,} coordinates; masks: {share}; {summary.steps} steps in "
+               f"{summary.seconds:.1f} s")
+    for task, m in summary.val.items():
+        click.echo(f"  val {task} material: plan ADE {m.plan_ade:.4f} | pred ADE {m.pred_ade:.4f} | "
+                   f"collision {m.collision_rate:.4f} (GT {m.gt_collision_rate:.4f})")
+
+
 def _spec(opts: dict[str, Any], required: bool) -> DataSpec | None:
     from mergekit_dpt.errors import DataError
     from mergekit_dpt.motion.data.spec import parse_data_spec

@@ -15,37 +15,19 @@ from typing import Any
 
 import torch
 from torch import nn
-from torch.torch_version import TorchVersion
 
 from mergekit_dpt.dpt.config import DPTConfig
 from mergekit_dpt.dpt.masks import MaskedParams, MaskSet
 from mergekit_dpt.dpt.scope import Outside, ParamPlan
 from mergekit_dpt.errors import ParameterError
+from mergekit_dpt.optim import BETAS as _BETAS
+from mergekit_dpt.optim import adam
 
 OptimizerFactory = Callable[[list[nn.Parameter], str], torch.optim.Optimizer]
 SchedulerFactory = Callable[[torch.optim.Optimizer, str], Any]
 
 
-BETAS = (0.9, 0.99)  # the DPT paper's Adam betas
-
-
-def adam(params: list[nn.Parameter], lr: float) -> torch.optim.Optimizer:
-    """Adam with the paper's betas; the fused implementation where this torch build has one.
-
-    Fused Adam is several times faster on CPU, and unlike the per-tensor implementation its cost does
-    not grow with the zero second moments of coordinates a mask keeps still (``sqrt(0)`` takes a slow
-    path in the vectorised CPU kernel).
-    """
-    if _fused_supported(params):
-        return torch.optim.Adam(params, lr=lr, betas=BETAS, fused=True)
-    return torch.optim.Adam(params, lr=lr, betas=BETAS)
-
-
-def _fused_supported(params: list[nn.Parameter]) -> bool:
-    devices = {p.device.type for p in params}
-    if not params or not devices <= {"cpu", "cuda"} or not all(p.is_floating_point() for p in params):
-        return False
-    return "cpu" not in devices or TorchVersion(torch.__version__) >= "2.4"
+BETAS = _BETAS  # the DPT paper's Adam betas
 
 
 def default_optimizer(lr: Mapping[str, float]) -> OptimizerFactory:

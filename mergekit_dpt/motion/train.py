@@ -20,6 +20,7 @@ from mergekit_dpt.errors import ParameterError
 from mergekit_dpt.motion.data.samples import MotionBatch, MotionLoader
 from mergekit_dpt.motion.losses import GameLoss, forecaster_step_loss, plan_loss, planner_step_loss, pred_loss
 from mergekit_dpt.motion.metrics import MotionMetrics, evaluate
+from mergekit_dpt.optim import adam
 
 LossFn = Callable[[nn.Module, MotionBatch], Tensor]
 TASKS = ("plan", "pred")
@@ -122,7 +123,7 @@ def fit(
 ) -> TrainResult:
     """Train ``model`` in place; returns the history (and restores the best epoch if ``keep_best``)."""
     torch.manual_seed(cfg.seed)
-    optims = [torch.optim.Adam(s.params, lr=cfg.lr, betas=cfg.betas) for s in steps]
+    optims = [adam(s.params, cfg.lr, cfg.betas) for s in steps]  # fused where available
     drop_epoch = int(cfg.lr_drop_at * cfg.epochs) if cfg.lr_drop_at < 1 else cfg.epochs
     result, best, best_state = TrainResult(), float("inf"), None
     for epoch in range(cfg.epochs):

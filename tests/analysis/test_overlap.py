@@ -75,7 +75,7 @@ def _brute(vectors: list[dict[str, torch.Tensor]], k_percent: float, groups: dic
         order = torch.sort(f.abs(), descending=True, stable=True).indices[:k]
         m = torch.zeros(d, dtype=torch.bool)
         m[order] = True
-        masks.append(m)
+        masks.append(m & (f != 0))  # a coordinate the task left at zero is never active
     count = sum(m.int() for m in masks)
     per_group = {}
     for g in sorted(set(group_ids)):
@@ -126,6 +126,25 @@ def test_two_pass_analysis_equals_three_pass(num_tasks, seed, rule, scope, ks, d
     shapes = {"a.0.w": (40, 3), "a.1.w": (77,), "emb": (9,)}
     vectors = [TaskVector.from_dict({n: (torch.round(torch.randn(s, generator=gen) * 3) / 3).to(dtype)
                                      for n, s in shapes.items()}) for _ in range(num_tasks)]
-    fused = analyze(vectors, k=ks, rule=rule, scope=scope, method="fused").to_json()
-    three = analyze(vectors, k=ks, rule=rule, scope=scope, method="three_pass").to_json()
+    fused = analyze(vectors, k=ks, rule=rule, scope=scope, method="fused", zeros_active=True).to_json()
+    three = analyze(vectors, k=ks, rule=rule, scope=scope, method="three_pass", zeros_active=True).to_json()
     assert fused == three
+    auto = analyze(vectors, k=ks, rule=rule, scope=scope).to_json()  # zeros inactive: fused or fallback
+    assert auto == analyze(vectors, k=ks, rule=rule, scope=scope, method="three_pass").to_json()
+
+
+def test_untouched_coordinates_are_never_active() -> None:
+    """DPT-like vectors: disjoint supports. Overlap is 0 at every K, also past the non-zero share."""
+    a = torch.zeros(100)
+    b = torch.zeros(100)
+    a[:40] = torch.linspace(1, 2, 40)
+    b[40:80] = -torch.linspace(1, 2, 40)
+    vectors = [TaskVector.from_dict({"w": a}), TaskVector.from_dict({"w": b})]
+    for rule in ("exact_count", "exact_ge", "ties_reference"):
+        report = analyze(vectors, k=(10, 40, 50, 90, 100), rule=rule)
+        assert [r.overlap_percent for r in report.results] == [0.0] * 5
+        assert report.result(90).active == {"<task vector 0>": 40, "<task vector 1>": 40}
+        counted = analyze(vectors, k=(50,), rule=rule, zeros_active=True).results[0]
+        assert counted.conflict > 0  # with --count-zeros, the zero ties fill the masks and collide
+    three = analyze(vectors, k=(10, 50), method="three_pass").to_json()
+    assert three == analyze(vectors, k=(10, 50)).to_json()
