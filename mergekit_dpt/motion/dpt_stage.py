@@ -24,6 +24,7 @@ from mergekit_dpt.motion.checkpoint import CONFIG_KEY, DATA_KEY, load_model, rea
 from mergekit_dpt.motion.data.spec import DataSpec, build_loaders
 from mergekit_dpt.motion.losses import plan_loss, pred_loss
 from mergekit_dpt.motion.metrics import MotionMetrics, evaluate
+from mergekit_dpt.motion.train import LossFn
 
 ENCODER_SCOPE = r"^(embed|local_former|global_former)\."
 PathLike = str | os.PathLike[str]
@@ -101,7 +102,7 @@ def dpt_materials(
     loaders = build_loaders(spec, batch_size, seed=seed, cache_dir=cache_dir, rotate=rotate, device=device)
     model = load_model(base, device)
     frozen = load_model(base, device).requires_grad_(False)
-    tasks = {"plan": functools.partial(plan_loss, frozen=frozen, lam=lam), "pred": pred_loss}
+    tasks: dict[str, LossFn] = {"plan": functools.partial(plan_loss, frozen=frozen, lam=lam), "pred": pred_loss}
     rates = lr or {"plan": 1e-4, "pred": 1e-4}
     trainer = DPTTrainer(model, tasks, allocation=shares, scope=scope, outside=outside, growth_fraction=growth,
                          forced_overlap=forced_overlap, lr=rates, device=device, seed=seed, progress=progress,
