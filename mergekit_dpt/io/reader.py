@@ -173,6 +173,18 @@ class Checkpoint:
         file.read_into(key, flat)
         return flat.view(info.shape)
 
+    def read_range(self, key: str, start: int, stop: int) -> torch.Tensor:
+        """Elements ``[start, stop)`` of the flattened tensor ``key``, read without the rest (1-D)."""
+        file = self._file(key)
+        info = file.infos[key]
+        if not 0 <= start <= stop <= info.numel:
+            raise ParameterError(f"{self.path}: range [{start}, {stop}) is outside tensor {key!r} of {info.numel}")
+        size = info.dtype.itemsize
+        raw = bytearray(file.read_bytes(key, start * size, stop * size))
+        if not raw:
+            return torch.empty(0, dtype=info.dtype)
+        return torch.frombuffer(raw, dtype=info.dtype)
+
     def metadata(self) -> dict[str, str]:
         """String metadata of the (first) safetensors file; ``{}`` for PyTorch files."""
         self._require_open()

@@ -143,6 +143,26 @@ class InputSet:
             _raise_nonfinite(key, out, base, t.label, self.base_label)
         return out
 
+    def sample_delta(self, task: int, key: str, ranges: Sequence[tuple[int, int]]) -> torch.Tensor | None:
+        """Task ``task``'s delta at the flat ``ranges`` of ``key`` (compute dtype), read without the rest.
+
+        None when the task cannot be read in pieces (an in-memory task vector).
+        """
+        t = self.tasks[task]
+        if t.kind == "vector" or not all(hasattr(s, "read_range") for s in (self.base, t.reader or self.base)):
+            return None
+        cdtype = self.compute_dtype(key)
+        parts = []
+        for start, stop in ranges:
+            if t.kind == "reference":
+                parts.append(torch.zeros(stop - start, dtype=cdtype))
+                continue
+            values = t.reader.read_range(key, start, stop).to(cdtype)
+            if t.kind == "finetuned":
+                values = values - self.base.read_range(key, start, stop).to(cdtype)
+            parts.append(values)
+        return torch.cat(parts) if parts else torch.empty(0, dtype=cdtype)
+
     def can_prefetch(self) -> bool:
         """Whether every input is a file read by positional I/O (worth reading ahead in a thread)."""
         stores = [self.base, *(t.reader for t in self.tasks if t.kind in ("finetuned", "stored"))]

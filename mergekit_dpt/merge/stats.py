@@ -17,6 +17,7 @@ k kept are the largest of the mask), capped at the mask's size.
 
 from __future__ import annotations
 
+import random
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
@@ -137,6 +138,7 @@ def _select_group(
     eligible: Any,
     out: dict[str, list[Selection]],
     fast: Callable[[TieRule, int, int], Selection | None] | None = None,
+    sampler: Callable[[str, int], torch.Tensor | None] | None = None,
 ) -> None:
     """Selections for the requests of one rule (scope id of task t is t): ``fast`` first, else one
     select_scoped call for the rest."""
@@ -157,8 +159,11 @@ def _select_group(
             slots.append((request.label, t))
     if not wanted:
         return
-    for (label, t), selection in zip(slots, select_scoped(source, wanted, rule, scope_of, eligible)):
+    for (label, t), selection in zip(slots, select_scoped(source, wanted, rule, scope_of, eligible, sampler)):
         out[label][t] = selection
+
+
+SAMPLE_BLOCK = 256  # contiguous elements per sampled block
 
 
 class TaskChunkSource:
@@ -206,6 +211,31 @@ class TaskChunkSource:
         assert self._delta is not None  # set by _load
         return self._delta[sl]
 
+    def sample(self, name: str, step: int) -> torch.Tensor | None:
+        """About one delta in ``step`` of a chunk (blocks at seeded offsets), eligible ones only.
+
+        Read from the files without the rest of the tensor; None when that is not possible (a
+        ``prepare`` step such as DARE's random drop needs the whole tensor, or an in-memory vector).
+        """
+        if self._prepare is not None:
+            return None
+        t, key, sl = self._index[name]
+        span = step * SAMPLE_BLOCK
+        rng = random.Random(f"{name}/{step}")
+        ranges = []
+        for start in range(sl.start, sl.stop, span):
+            stop = min(start + span, sl.stop)
+            block = min(SAMPLE_BLOCK, stop - start)
+            offset = start + rng.randrange(stop - start - block + 1)
+            if stop - start >= span or rng.random() < (stop - start) / span:  # uniform density at the ends
+                ranges.append((offset, offset + block))
+        values = self._inputs.sample_delta(t, key, ranges)
+        mask = self._mask(t, key)
+        if values is None or mask is None or not ranges:
+            return values
+        keep = torch.cat([mask[a:b] for a, b in ranges])
+        return values[keep]
+
     def eligible(self, name: str) -> torch.Tensor | None:
         t, key, sl = self._index[name]
         mask = self._mask(t, key)
@@ -251,5 +281,5 @@ def global_selections(
         eligible = source.eligible if inputs.has_masks else None
         sizes = scope_sizes(source, scope_of, eligible) if eligible is not None else {
             t: n_scope for t in range(inputs.num_tasks)}
-        _select_group(group, inputs.num_tasks, n_scope, sizes, source, scope_of, eligible, out)
+        _select_group(group, inputs.num_tasks, n_scope, sizes, source, scope_of, eligible, out, sampler=source.sample)
     return out

@@ -20,6 +20,7 @@ from functools import lru_cache
 
 import torch
 
+from mergekit_dpt.select.bracket import Sampler, bracket_ranks
 from mergekit_dpt.select.keys import exclude_ineligible, key_bits, key_dtype, magnitude_keys
 from mergekit_dpt.select.source import Eligibility, TensorSource, eligible_of
 
@@ -139,11 +140,13 @@ def find_ranks(
     queries: Sequence[RankQuery],
     scope_of: Mapping[str, int] | None = None,
     eligible: Eligibility = None,
+    sampler: Sampler | None = None,
 ) -> list[RankAnswer]:
     """Answer every query exactly in as few streaming passes as the data allows.
 
     ``scope_of`` maps tensor names to scope ids (default: one scope 0 holding every tensor).
-    Ranks must lie in 1..(eligible size of the scope).
+    Ranks must lie in 1..(eligible size of the scope). With a ``sampler`` (see
+    :mod:`mergekit_dpt.select.bracket`), small top percentiles are answered in one pass.
     """
     names = list(source.names())
     scopes = scope_of if scope_of is not None else dict.fromkeys(names, 0)
@@ -153,6 +156,11 @@ def find_ranks(
         if not 1 <= state.query.rank <= state.population:
             raise ValueError(f"rank {state.query.rank} outside 1..{state.population} of scope {state.query.scope}")
     kdtype = key_dtype(source.dtype(n) for n in names)
+    if sampler is not None:
+        found = bracket_ranks(source, [(s.query.scope, s.query.rank) for s in states], scopes, sizes, eligible,
+                              sampler, kdtype)
+        for index, (key, greater, equal, per_tensor) in found.items():
+            states[index].answer = RankAnswer(key, greater, equal, per_tensor)
     work = _Workspace(kdtype)
     while any(s.answer is None for s in states):
         _run_pass(source, names, scopes, eligible, [s for s in states if s.answer is None], work)

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 import torch
 
+from mergekit_dpt.select.bracket import Sampler
 from mergekit_dpt.select.keys import exclude_ineligible, key_dtype, key_to_float, magnitude_keys
 from mergekit_dpt.select.radix import RankQuery, find_ranks, scope_sizes
 from mergekit_dpt.select.rules import TieRule, keep_count, requested_rank
@@ -83,8 +84,13 @@ def select_scoped(
     rule: TieRule | str = TieRule.EXACT_COUNT,
     scope_of: Mapping[str, int] | None = None,
     eligible: Eligibility = None,
+    sampler: Sampler | None = None,
 ) -> list[Selection]:
-    """Selections for ``(scope, k)`` requests; tensors are assigned to scopes by ``scope_of``."""
+    """Selections for ``(scope, k)`` requests; tensors are assigned to scopes by ``scope_of``.
+
+    ``sampler(name, step)``: optional cheap sampling of a tensor (one pass instead of two for small
+    top percentiles; see :mod:`mergekit_dpt.select.bracket`). The answer is the same either way.
+    """
     src = as_source(source)
     tie_rule = TieRule.parse(rule)
     names = list(src.names())
@@ -93,7 +99,7 @@ def select_scoped(
     kdtype = key_dtype(src.dtype(n) for n in names) if names else torch.int32
     ranks = [requested_rank(k, sizes.get(scope, 0), tie_rule) for scope, k in requests]
     queries = [RankQuery(scope, r) for (scope, _), r in zip(requests, ranks) if r is not None]
-    answers = iter(find_ranks(src, queries, scopes, eligible)) if queries else iter(())
+    answers = iter(find_ranks(src, queries, scopes, eligible, sampler)) if queries else iter(())
     out: list[Selection] = []
     for (scope, k), rank in zip(requests, ranks):
         n = sizes.get(scope, 0)

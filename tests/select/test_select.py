@@ -174,3 +174,39 @@ def test_many_counts_share_passes_and_match_sort() -> None:
     sels = select_ranks(Counting(), counts)
     assert [s.threshold for s in sels] == [_sorted_threshold(tensors, k) for k in counts]
     assert len(calls) == 2 * len(tensors)  # one histogram pass + one gather pass, for all four K
+
+
+def _sampler_of(tensors: dict[str, torch.Tensor]):
+    calls = []
+
+    def sampler(name: str, step: int) -> torch.Tensor:
+        calls.append(name)
+        return tensors[name].reshape(-1)[::step]
+
+    return sampler, calls
+
+
+def test_bracketed_selection_equals_radix_and_falls_back(monkeypatch: pytest.MonkeyPatch) -> None:
+    from mergekit_dpt.select import bracket, select_scoped
+
+    monkeypatch.setattr(bracket, "SAMPLE_TARGET", 256)
+    monkeypatch.setattr(bracket, "MIN_STEP", 4)
+    gen = torch.Generator().manual_seed(5)
+    tensors = {f"t{i}": torch.randn(3000 + 17 * i, generator=gen) for i in range(5)}
+    tensors["t2"][:500] = 0.75  # heavy ties
+    n = sum(t.numel() for t in tensors.values())
+    requests = [(0, keep_count(n, p)) for p in (0.5, 1, 5, 60)]
+    for rule in ("exact_count", "exact_ge", "strict_gt"):
+        plain = select_scoped(tensors, requests, rule)
+        sampler, calls = _sampler_of(tensors)
+        fast = select_scoped(tensors, requests, rule, sampler=sampler)
+        assert calls and [s.threshold for s in fast] == [s.threshold for s in plain]
+        assert [s.kept for s in fast] == [s.kept for s in plain]
+        for a, b in zip(fast, plain):
+            assert _as_lists(masks_of(a, tensors)) == _as_lists(masks_of(b, tensors))
+
+    def liar(name: str, step: int) -> torch.Tensor:  # a sample of the largest values only: brackets too high
+        return torch.full((tensors[name].numel() // step,), 1e6)
+
+    lied = select_scoped(tensors, requests, "exact_count", sampler=liar)
+    assert [s.threshold for s in lied] == [s.threshold for s in select_scoped(tensors, requests)]
