@@ -81,7 +81,7 @@ def bracket_ranks(
             budget += brackets[index][1]
     if not chosen:
         return {}
-    floor = {}
+    floor: dict[int, int] = {}
     for index, lo in chosen.items():
         scope = queries[index][0]
         floor[scope] = min(lo, floor.get(scope, lo))
