@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 from mergekit_dpt.analysis.report import GroupCounts, KResult, PairCounts
+from mergekit_dpt.buffers import Buffers
 from mergekit_dpt.select import MappingSource, Selection, TensorSource, TieRule, keep_count, select_ranks, select_scoped
 from mergekit_dpt.select.keys import key_dtype, magnitude_keys
 
@@ -71,18 +72,7 @@ def thresholds_for(
     return out
 
 
-class _Work:
-    """Per-task scratch buffers reused across tensors (fresh allocations page-fault)."""
-
-    def __init__(self) -> None:
-        self._bufs: dict[tuple[str, torch.dtype], torch.Tensor] = {}
-
-    def get(self, name: str, n: int, dtype: torch.dtype) -> torch.Tensor:
-        buf = self._bufs.get((name, dtype))
-        if buf is None or buf.numel() < n:
-            buf = torch.empty(max(n, 1), dtype=dtype)
-            self._bufs[(name, dtype)] = buf
-        return buf[:n]
+_Work = Buffers  # per-task scratch buffers reused across tensors
 
 
 def count_masks(

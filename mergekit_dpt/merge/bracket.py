@@ -18,8 +18,9 @@ import numpy as np
 import torch
 
 from mergekit_dpt.select import Selection, TieRule
-from mergekit_dpt.select.keys import key_dtype, key_to_float, magnitude_keys
+from mergekit_dpt.select.keys import key_dtype, magnitude_keys
 from mergekit_dpt.select.rules import requested_rank
+from mergekit_dpt.select.selection import selection_from_answer
 
 SAMPLE = 1 << 14  # sampled magnitudes per tensor
 MIN_NUMEL = 1 << 16  # below this the radix selector's passes are cheap enough
@@ -87,19 +88,5 @@ def _selection(
 ) -> Selection:
     kdtype = key_dtype([torch.float32])
     key = int(magnitude_keys(torch.tensor([threshold], dtype=torch.float32), kdtype)[0])
-    quota: dict[str, int] = {}
-    if rule is TieRule.EXACT_COUNT:
-        budget = k - greater
-        for name, count in zip(names, equal):
-            if budget <= 0:
-                break
-            take = min(budget, count)
-            if take:
-                quota[name] = take
-                budget -= take
-        kept = k
-    elif rule is TieRule.STRICT_GT:
-        kept = greater
-    else:
-        kept = greater + sum(equal)
-    return Selection(rule, n, k, kept, key, key_to_float(key, kdtype), False, kdtype, quota)
+    per_tensor = {name: count for name, count in zip(names, equal) if count}
+    return selection_from_answer(rule, n, k, kdtype, key, greater, sum(equal), per_tensor, names)

@@ -20,6 +20,7 @@ from functools import lru_cache
 
 import torch
 
+from mergekit_dpt.buffers import Buffers
 from mergekit_dpt.select.bracket import Sampler, bracket_ranks
 from mergekit_dpt.select.keys import exclude_ineligible, key_bits, key_dtype, magnitude_keys
 from mergekit_dpt.select.source import Eligibility, TensorSource, eligible_of
@@ -61,19 +62,12 @@ class _State:
     answer: RankAnswer | None = None
 
 
-class _Workspace:
-    """Reusable scratch buffers (fresh allocations page-fault and dominate streaming passes)."""
+class _Workspace(Buffers):
+    """Reusable scratch buffers of one selection, with the scope's key dtype."""
 
     def __init__(self, kdtype: torch.dtype) -> None:
+        super().__init__()
         self.kdtype = kdtype
-        self._bufs: dict[str, torch.Tensor] = {}
-
-    def get(self, name: str, n: int, dtype: torch.dtype) -> torch.Tensor:
-        buf = self._bufs.get(name)
-        if buf is None or buf.numel() < n or buf.dtype != dtype:
-            buf = torch.empty(max(n, 1), dtype=dtype)
-            self._bufs[name] = buf
-        return buf[:n]
 
 
 @lru_cache(maxsize=1)

@@ -108,12 +108,12 @@ def select_scoped(
             continue
         ans = next(answers)
         members = [m for m in names if scopes[m] == scope]
-        out.append(_from_answer(tie_rule, n, k, kdtype, ans.key, ans.num_greater, ans.num_equal,
+        out.append(selection_from_answer(tie_rule, n, k, kdtype, ans.key, ans.num_greater, ans.num_equal,
                                 ans.equal_per_tensor, members))
     return out
 
 
-def _from_answer(
+def selection_from_answer(
     rule: TieRule,
     n: int,
     k: int,
@@ -124,6 +124,8 @@ def _from_answer(
     equal_per_tensor: Mapping[str, int],
     order: Sequence[str],
 ) -> Selection:
+    """The selection of rule ``rule`` whose threshold key is ``key``, given how many keys of the scope
+    are greater and equal; ``equal_per_tensor`` and the position ``order`` place exact_count's ties."""
     quota: dict[str, int] = {}
     if rule is TieRule.EXACT_COUNT:
         budget = k - greater

@@ -7,7 +7,10 @@ from typing import Protocol
 
 import torch
 
+from mergekit_dpt.buffers import Buffers
 from mergekit_dpt.errors import KeyMismatchError, format_names
+
+__all__ = ["Buffers", "DictStore", "TensorStore", "check_same_keys", "compute_dtype", "floating_keys", "store_label"]
 
 
 class TensorStore(Protocol):
@@ -80,17 +83,3 @@ def check_same_keys(
         missing,
         unexpected,
     )
-
-
-class Buffers:
-    """Named flat scratch tensors, grown on demand and reused (fresh memory page-faults)."""
-
-    def __init__(self) -> None:
-        self._bufs: dict[tuple[str, torch.dtype], torch.Tensor] = {}
-
-    def get(self, name: str, n: int, dtype: torch.dtype) -> torch.Tensor:
-        buf = self._bufs.get((name, dtype))
-        if buf is None or buf.numel() < n:
-            buf = torch.empty(max(n, 1), dtype=dtype)
-            self._bufs[(name, dtype)] = buf
-        return buf[:n]
