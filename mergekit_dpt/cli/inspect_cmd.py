@@ -21,12 +21,15 @@ def describe(path: str, groups: tuple[str, ...] = ()) -> dict[str, Any]:
         rules = GroupRules.from_strings(groups) if groups else GroupRules.from_metadata(meta)
         group_of, order = assign_groups([i.name for i in infos], rules)
         group_rows: dict[str, dict[str, Any]] = {g: {"name": g, "tensors": 0, "num_params": 0} for g in order}
-        for info in infos:
+        aliases = dict(ckpt.aliases)
+        stored = [i for i in infos if i.name not in aliases]  # a tied weight counts once
+        for info in stored:
             row = group_rows[group_of[info.name]]
             row["tensors"] += 1
             row["num_params"] += info.numel
+        group_rows = {g: r for g, r in group_rows.items() if r["tensors"]}
         dtypes: dict[str, int] = {}
-        for info in infos:
+        for info in stored:
             key = str(info.dtype).replace("torch.", "")
             dtypes[key] = dtypes.get(key, 0) + info.numel
         return {
@@ -35,14 +38,14 @@ def describe(path: str, groups: tuple[str, ...] = ()) -> dict[str, Any]:
             "files": [str(f) for f in ckpt.files],
             "num_tensors": len(infos),
             "num_params": ckpt.num_params(),
-            "bytes": sum(i.nbytes for i in infos),
+            "bytes": sum(i.nbytes for i in stored),
             "dtypes": dtypes,
-            "aliases": dict(ckpt.aliases),
+            "aliases": aliases,
             "groups": list(group_rows.values()),
             "group_source": "user" if groups else ("metadata" if rules is not None else "auto"),
             "tensors": [
                 {"name": i.name, "shape": list(i.shape), "dtype": str(i.dtype).replace("torch.", ""),
-                 "numel": i.numel, "group": group_of[i.name]}
+                 "numel": i.numel, "group": group_of[i.name], "tied_to": aliases.get(i.name)}
                 for i in infos
             ],
             "provenance": read_provenance(meta),
@@ -74,7 +77,8 @@ def render(info: dict[str, Any], show_tensors: bool) -> None:
             table.add_column(col, justify="right" if col == "numel" else "left")
         for t in info["tensors"]:
             shape = "x".join(map(str, t["shape"])) or "scalar"
-            table.add_row(t["name"], shape, t["dtype"], f"{t['numel']:,}", t["group"])
+            group = f"(tied to {t['tied_to']})" if t["tied_to"] else t["group"]
+            table.add_row(t["name"], shape, t["dtype"], f"{t['numel']:,}", group)
         console.print(table)
     if info["provenance"]:
         prov = info["provenance"]

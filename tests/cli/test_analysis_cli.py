@@ -133,3 +133,13 @@ def test_extract_never_overwrites_an_input(files: dict[str, Path]) -> None:
     before = files["plan"].read_bytes()
     _expect_error(["extract", "--base", files["base"], files["plan"], "-o", files["plan"]], "plan.safetensors")
     assert files["plan"].read_bytes() == before
+
+
+def test_inspect_counts_tied_weights_once(tmp_path: Path) -> None:
+    model = torch.nn.Sequential(torch.nn.Embedding(10, 4), torch.nn.Linear(4, 10, bias=False))
+    model[1].weight = model[0].weight
+    torch.save({"state_dict": model.state_dict(), "epoch": 3}, tmp_path / "tied.ckpt")
+    data = json.loads(run("inspect", tmp_path / "tied.ckpt", "--json").output)
+    assert data["num_params"] == 40 and data["bytes"] == 160 and data["dtypes"] == {"float32": 40}
+    assert data["aliases"] == {"1.weight": "0.weight"} and sum(g["num_params"] for g in data["groups"]) == 40
+    assert "tied to 0.weight" in run("inspect", tmp_path / "tied.ckpt").output
