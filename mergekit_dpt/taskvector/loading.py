@@ -134,9 +134,18 @@ def load_inputs(
         else:
             loaded.append(LoadedVector(name, _diff_vector(base_reader, reader), label, meta, False, reader))
     keys, skipped = _common_keys(loaded, allow_missing)
-    keys = filter_keys(keys, include, exclude)
+    tied = _aliases(base_reader, loaded)
+    keys = filter_keys([k for k in keys if k not in tied], include, exclude)  # a tied weight counts once
     _check_shapes(loaded, keys)
     return LoadedInputs(loaded, keys, skipped, base_reader)
+
+
+def _aliases(base: Any, loaded: Sequence[LoadedVector]) -> set[str]:
+    """Names that alias another tensor (tied weights) in the base or in any input."""
+    names: set[str] = set(getattr(base, "aliases", {}) or {})
+    for v in loaded:
+        names |= set(getattr(v.reader, "aliases", {}) or {})
+    return names
 
 
 def _label(item: object, index: int) -> str:

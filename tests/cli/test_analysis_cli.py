@@ -143,3 +143,15 @@ def test_inspect_counts_tied_weights_once(tmp_path: Path) -> None:
     assert data["num_params"] == 40 and data["bytes"] == 160 and data["dtypes"] == {"float32": 40}
     assert data["aliases"] == {"1.weight": "0.weight"} and sum(g["num_params"] for g in data["groups"]) == 40
     assert "tied to 0.weight" in run("inspect", tmp_path / "tied.ckpt").output
+
+
+def test_analyze_counts_tied_weights_once(tmp_path: Path) -> None:
+    paths = []
+    for seed in (0, 1, 2):
+        torch.manual_seed(seed)
+        model = torch.nn.Sequential(torch.nn.Embedding(10, 4), torch.nn.Linear(4, 10, bias=False))
+        model[1].weight = model[0].weight
+        paths.append(tmp_path / f"m{seed}.pt")
+        torch.save(model.state_dict(), paths[-1])
+    data = json.loads(run("analyze", "--base", paths[0], paths[1], paths[2], "--json").output)
+    assert data["num_params"] == 40 and data["group_order"] == ["0"]
