@@ -23,7 +23,7 @@ from typing import Any
 
 import torch
 
-from mergekit_dpt.study import Reporter, StudyConfig, StudyResult, Workspace, make_spec, run_study
+from mergekit_dpt.study import MethodResult, Reporter, StudyConfig, StudyResult, Workspace, make_spec, run_study
 from mergekit_dpt.study import claims as cl
 from mergekit_dpt.study import figures as fig
 from mergekit_dpt.study import report as rp
@@ -34,6 +34,17 @@ from mergekit_dpt.study.run import TABLE1, TABLE2
 from mergekit_dpt.study.stages import pretrain_base
 
 ROOT = Path(__file__).resolve().parent
+HIGH_K = 40.0  # the DPT sweeps are also merged at this K (the largest of the paper's K sweep): at the headline
+#   K = 1% a merge of short fine-tunes stays within 0.1% of the pretrained model, so nothing could show
+
+
+def sweep_ks(cfg: StudyConfig) -> list[float]:
+    return sorted({cfg.sm_k, HIGH_K})
+
+
+HIGH_SUFFIX = f" (K={HIGH_K:g}%)"
+TABLE2_HIGH = ("Task Arithmetic", "DPT + TA", "TIES", "DPT + TIES", f"Sparse Merging{HIGH_SUFFIX}",
+               f"DPT + SM{HIGH_SUFFIX}")
 
 
 def parse_args() -> argparse.Namespace:
@@ -103,8 +114,25 @@ def main_study(ws: Workspace, seeds: int) -> list[StudyResult]:
         key = {"cfg": seeded.cfg.to_dict(), "spec": ws.spec.to_dict()}
         raw = cached_json(ws.work / f"seed{seed}" / "result.json", key,
                           lambda s=seeded: run_study(s, base).to_json())
-        runs.append(StudyResult.from_json(raw))
+        run = StudyResult.from_json(raw)
+        extra = cached_json(ws.work / f"seed{seed}" / "high_k.json", {**key, "k": HIGH_K},
+                            lambda s=seeded: high_k_rows(s, base))
+        run.methods += [MethodResult(**m) for m in extra]
+        runs.append(run)
     return runs
+
+
+def high_k_rows(ws: Workspace, base: Path) -> list[dict[str, Any]]:
+    """Sparse Merging and DPT + SM of one seed's materials at K = HIGH_K (rows named "... (K=40%)")."""
+    seed_dir = ws.work / f"seed{ws.cfg.seed}"
+    plain = Materials(base, seed_dir / "plan.safetensors", seed_dir / "pred.safetensors", False)
+    ev = Evaluator(base, ws.evaluate, ws.device)
+    rows = []
+    for name, materials in (("Sparse Merging", plain), ("DPT + SM", Materials.from_dpt(seed_dir / "dpt"))):
+        metrics = ev(merged("sparse", materials, k=HIGH_K)).to_dict()
+        rows.append(MethodResult(f"{name}{HIGH_SUFFIX}", "method", materials.dpt, metrics,
+                                 {"method": "sparse", "k": HIGH_K}).__dict__)
+    return rows
 
 
 def sweeps(ws: Workspace) -> dict[str, Any]:
@@ -112,9 +140,11 @@ def sweeps(ws: Workspace) -> dict[str, Any]:
     plain = Materials(base, ws.work / "seed0" / "plan.safetensors", ws.work / "seed0" / "pred.safetensors", False)
     dpt = Materials.from_dpt(ws.work / "seed0" / "dpt")
     key = {"cfg": ws.cfg.to_dict(), "spec": ws.spec.to_dict()}
-    out: dict[str, Any] = {}
+    ks = sweep_ks(ws.cfg)
+    out: dict[str, Any] = {"ks": ks}
     for name in ("allocation", "growth", "forced_overlap"):
-        out[name] = cached_json(ws.work / "sweeps" / f"{name}.json", key, lambda n=name: sw.dpt_sweep(ws, base, n))
+        out[name] = cached_json(ws.work / "sweeps" / f"{name}.json", {**key, "ks": ks},
+                                lambda n=name: sw.dpt_sweep(ws, base, n, ks=ks))
     out["k"] = cached_json(ws.work / "sweeps" / "k.json", key, lambda: sw.k_sweep(ws, plain, dpt))
     out["both_plain"] = cached_json(ws.work / "sweeps" / "both_plain.json", key, lambda: sw.both_merged(ws, plain))
     out["both_dpt"] = cached_json(ws.work / "sweeps" / "both_dpt.json", key, lambda: sw.both_merged(ws, dpt))
@@ -138,9 +168,10 @@ def investigations(ws: Workspace, args: argparse.Namespace, capacity: bool) -> d
     key = {"cfg": ws.cfg.to_dict(), "spec": ws.spec.to_dict()}
     return {
         "pretraining": cached_json(ws.work / "investigate" / "pretraining.json", key, lambda: pretraining(ws)),
-        "dpt_lr": cached_json(ws.work / "investigate" / "dpt_lr.json", key,
+        "dpt_lr": cached_json(ws.work / "investigate" / "dpt_lr.json", {**key, "ks": sweep_ks(ws.cfg)},
                               lambda: sw.dpt_sweep(ws, ws.work / "pretrained.safetensors", "dpt_lr",
-                                                   [ws.cfg.dpt_lr / 3, ws.cfg.dpt_lr, ws.cfg.dpt_lr * 3])),
+                                                   [ws.cfg.dpt_lr / 3, ws.cfg.dpt_lr, ws.cfg.dpt_lr * 3],
+                                                   ks=sweep_ks(ws.cfg))),
         "merge_scope": cached_json(ws.work / "investigate" / "merge_scope.json", key, lambda: merge_scope(ws)),
         "analysis_scope": cached_json(ws.work / "investigate" / "analysis_scope.json", key,
                                       lambda: analysis_scope(ws)),
@@ -151,7 +182,10 @@ def table2(ws: Workspace, cfg: StudyConfig, work: Path, base: Path | None, name:
     """Table 2 (no JR / PCGrad / CAGrad) for another config, in its own work folder."""
     other = Workspace(cfg, ws.spec, work, ws.reporter, ws.device, ws.cache_dir)
     key = {"cfg": cfg.to_dict(), "spec": ws.spec.to_dict()}
-    return cached_json(work / name, key, lambda: run_study(other, base, baselines=False).to_json())
+    raw = cached_json(work / name, key, lambda: run_study(other, base, baselines=False).to_json())
+    extra = cached_json(work / "seed0" / "high_k.json", {**key, "k": HIGH_K},
+                        lambda: high_k_rows(other, base or work / "pretrained.safetensors"))
+    return {**raw, "methods": raw["methods"] + extra}
 
 
 def analysis_scope(ws: Workspace) -> dict[str, Any]:
@@ -214,24 +248,28 @@ def all_claims(doc: dict[str, Any]) -> list[cl.Claim]:
         "a": {f: cl.claim_a([r.overlap["plain"] for r in rs]) for f, rs in runs.items()},
         "b": {f: cl.claim_b(rows[f], [r.overlap["dpt"] for r in rs], [r.overlap["dpt_count_zeros"] for r in rs])
               for f, rs in runs.items()},
-        "c": {f: cl.claim_c(rows[f]) for f in runs},
+        "c": {**{f"{f}, K={doc['config']['sm_k']:g}%": cl.claim_c(rows[f]) for f in runs},
+              **{f"{f}, K={HIGH_K:g}%": cl.claim_c(rows[f], HIGH_SUFFIX) for f in runs
+                 if f"DPT + SM{HIGH_SUFFIX}" in rows[f]}},
         "d": {f: cl.claim_d(rows[f]) for f in runs},
     }
-    sweeps = doc["sweeps"]
-    per["e"] = {f: cl.claim_e(s["forced_overlap"]) for f, s in sweeps.items()}
-    per["f"] = {f: cl.claim_f(s["allocation"], s["both_plain"]) for f, s in sweeps.items()}
+    sweeps, k0 = doc["sweeps"], doc["config"]["sm_k"]
+    at = [(f, s, k) for f, s in sweeps.items() for k in s.get("ks", [k0])]
+    per["e"] = {f"{f}, K={k:g}%": cl.claim_e(sw.at_k(s["forced_overlap"], k, k0)) for f, s, k in at}
+    per["f"] = {f"{f}, K={k:g}%": cl.claim_f(sw.at_k(s["allocation"], k, k0), s["both_plain"]) for f, s, k in at}
     per["auto_k"] = {f: cl.claim_auto("auto_k", "--k auto matches or beats the best hand-picked K (DPT + SM)",
                                       s["k"]["dpt"]["rows"], {**s["k"]["dpt"]["auto"]["test"],
                                                               "pick": f"K={s['k']['dpt']['auto']['best']:g}%"}, 1.0)
                      for f, s in sweeps.items()}
-    per["auto_allocation"] = {f: cl.claim_auto("auto_allocation", "--allocation auto matches or beats the best "
-                                               "hand-picked ratio (DPT + SM)", s["allocation"], _auto_row(s), "50:50")
-                              for f, s in sweeps.items()}
+    per["auto_allocation"] = {
+        f"{f}, K={k:g}%": cl.claim_auto("auto_allocation", "--allocation auto matches or beats the best hand-picked "
+                                        "ratio (DPT + SM)", rows, _auto_row(rows), "50:50")
+        for f, s, k in at for rows in [sw.at_k(s["allocation"], k, k0)]}
     return [rp.combine(key, next(iter(v.values())).statement, v) for key, v in per.items() if v]
 
 
-def _auto_row(sweep: dict[str, Any]) -> dict[str, Any]:
-    row = next(r for r in sweep["allocation"] if r["setting"] == "auto")
+def _auto_row(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    row = next(r for r in rows if r["setting"] == "auto")
     shares = row.get("shares") or {}
     return {**row, "pick": f"shares {shares.get('plan', 0):.2f}:{shares.get('pred', 0):.2f}"}
 
@@ -286,12 +324,19 @@ def write_report(doc: dict[str, Any], claims: list[cl.Claim], figures: list[str]
              rp.overlap_table(runs, "dpt_count_zeros"), ""]
     lines.append(rp.tables_section("Table 1: all baselines", rp.fold_rows(runs, TABLE1)))
     lines.append(rp.tables_section("Table 2: each merge without and with DPT", rp.fold_rows(runs, TABLE2)))
+    lines.append(rp.tables_section(f"Table 2 with Sparse Merging at K = {HIGH_K:g}%", rp.fold_rows(runs, TABLE2_HIGH),
+                                   "TA and TIES as above; SM and DPT + SM of the same materials merged at K = "
+                                   f"{HIGH_K:g}% instead of {cfg['sm_k']:g}%."))
+    k0 = cfg["sm_k"]
     for fold, s in doc["sweeps"].items():
-        lines += [f"## Sweeps on {fold} (seed 0; DPT + SM at K = {cfg['sm_k']:g}%)", "",
-                  "### allocation ratio (plan:pred)", "", rp.sweep_table(s["allocation"], "allocation"), "",
-                  "### growth:frozen", "", rp.sweep_table(s["growth"], "growth:frozen"), "",
-                  "### forced overlap", "", rp.sweep_table(s["forced_overlap"], "forced overlap"), "",
-                  "### K sweep of Sparse Merging", "", rp.k_table(s["k"]), "",
+        ks = s.get("ks", [k0])
+        lines += [f"## Sweeps on {fold} (seed 0; DPT + SM at K = {', '.join(f'{k:g}%' for k in ks)})", ""]
+        for setting, title in (("allocation", "allocation ratio (plan:pred)"), ("growth", "growth:frozen"),
+                               ("forced_overlap", "forced overlap")):
+            for k in ks:
+                lines += [f"### {title}, DPT + SM at K = {k:g}%", "",
+                          rp.sweep_table(sw.at_k(s[setting], k, k0), title.split(" (")[0]), ""]
+        lines += ["### K sweep of Sparse Merging", "", rp.k_table(s["k"]), "",
                   "### Both Merged", "", rp.both_table(s["both_plain"], "plain"), "",
                   rp.both_table(s["both_dpt"], "DPT"), ""]
     for fold, inv in doc["investigations"].items():
@@ -300,7 +345,8 @@ def write_report(doc: dict[str, Any], claims: list[cl.Claim], figures: list[str]
         lines += [f"## Investigations on {fold}", "", "### pretraining objective (pretrained model, test split)", "",
                   rp.pretraining_table(inv["pretraining"]), "",
                   "### DPT learning rate (DPT + SM)", "",
-                  rp.sweep_table([{**r, "setting": f"{r['setting']:g}"} for r in inv["dpt_lr"]], "dpt lr"), "",
+                  rp.sweep_table([{**r, "setting": f"{r['setting']:g}, K={r.get('k', k0):g}%"}
+                                  for r in inv["dpt_lr"]], "dpt lr"), "",
                   "### merge scope (Sparse Merging)", "", rp.sweep_table(inv["merge_scope"], "scope"), "",
                   "### analysis scope (Overlap(K) of the seed-0 materials)", "",
                   *[f"- {line}" for line in overlap_lines(inv.get("analysis_scope", {}))], ""]
@@ -309,7 +355,7 @@ def write_report(doc: dict[str, Any], claims: list[cl.Claim], figures: list[str]
             if part in inv:
                 other = StudyResult.from_json(inv[part])
                 lines += [f"### {title.format(**other.config)} (seed 0)", "",
-                          rp.markdown_table(rp.aggregate([other], TABLE2)), "",
+                          rp.markdown_table(rp.aggregate([other], (*TABLE2, *TABLE2_HIGH[-2:]))), "",
                           *[f"- {line}" for line in overlap_lines(other.overlap)], ""]
     lines += ["## Figures", "", *[f"![{f}]({f})" for f in figures if f.endswith(".png")], ""]
     (out / f"{name}.md").write_text("\n".join(lines))

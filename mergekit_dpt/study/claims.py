@@ -94,9 +94,12 @@ def _clear(count: int | None) -> str:
     return "" if count is None else f" ({count} by more than one std)"
 
 
-def claim_c(rows: Mapping[str, Row]) -> Claim:
-    ours = rows["DPT + SM"]
-    counts = {name: better_count(ours, rows[name]) for name in ("Task Arithmetic", "TIES", "Sparse Merging")}
+def claim_c(rows: Mapping[str, Row], suffix: str = "") -> Claim:
+    """``suffix``: the Sparse Merging rows to compare (``" (K=40%)"`` for "DPT + SM (K=40%)"; default the
+    study's own K)."""
+    ours = rows[f"DPT + SM{suffix}"]
+    names = ("Task Arithmetic", "TIES", f"Sparse Merging{suffix}")
+    counts = {name: better_count(ours, rows[name]) for name in names}
     ok = [n for n, (w, _) in counts.items() if w >= 5]
     verdict = HOLDS if len(ok) == len(counts) else (PARTLY if ok else FAILS)
     text = "; ".join(f"vs {n}: better on {w}/6{_clear(c)}" for n, (w, c) in counts.items())

@@ -1,7 +1,7 @@
 """The paper's sensitivity studies on one data set and seed, and the two adaptive choices of §4.
 
-* :func:`dpt_sweep` — DPT + Sparse Merging (K = ``cfg.sm_k``) for several allocation ratios
-  (90:10 ... 10:90 and ``auto``), growth:frozen schedules or forced-overlap levels;
+* :func:`dpt_sweep` — DPT + Sparse Merging (at ``cfg.sm_k`` and any other K) for several allocation
+  ratios (90:10 ... 10:90 and ``auto``), growth:frozen schedules, forced-overlap levels or learning rates;
 * :func:`k_sweep` — Sparse Merging of the plain and the DPT materials for K in 1..40%, and ``--k auto``
   (:func:`mergekit_dpt.merge.auto.choose_k` scored on the validation split);
 * :func:`both_merged` — "Both Merged" (target at K, the other task at 40%) against the single-task
@@ -43,8 +43,10 @@ def _folder(ws: Workspace, name: str, value: Any) -> Path:
     return ws.work / f"seed{cfg.seed}" / f"dpt-{name}-{text}"
 
 
-def dpt_sweep(ws: Workspace, base: Path, name: str, values: Sequence[Any] | None = None) -> list[dict[str, Any]]:
-    """DPT + SM for each value of ``name`` (allocation, growth or forced_overlap)."""
+def dpt_sweep(ws: Workspace, base: Path, name: str, values: Sequence[Any] | None = None,
+              ks: Sequence[float] | None = None) -> list[dict[str, Any]]:
+    """DPT + SM at each K of ``ks`` (default: ``cfg.sm_k``) for each value of ``name`` (allocation, growth,
+    forced_overlap or dpt_lr); every row records its ``k``. The DPT run of a value is trained once."""
     ev = Evaluator(base, ws.evaluate, ws.device)
     reference = ev(ev.base_state)
     out = []
@@ -52,10 +54,17 @@ def dpt_sweep(ws: Workspace, base: Path, name: str, values: Sequence[Any] | None
         folder = _folder(ws, name, value)
         summary = run_dpt(ws, base, folder, **{name: value})
         materials = Materials.from_dpt(folder)
-        metrics = ev(merged("sparse", materials, k=ws.cfg.sm_k))
         single = {t: ev(_load_state(materials.task(t))).to_dict() for t in ("plan", "pred")}
-        out.append(row(value, metrics, reference, shares=summary.shares, probe=summary.probe, materials=single))
+        for k in ks or (ws.cfg.sm_k,):
+            metrics = ev(merged("sparse", materials, k=k))
+            out.append(row(value, metrics, reference, k=k, shares=summary.shares, probe=summary.probe,
+                           materials=single))
     return out
+
+
+def at_k(rows: Sequence[dict[str, Any]], k: float, default_k: float) -> list[dict[str, Any]]:
+    """The rows of a :func:`dpt_sweep` made at ``k`` (rows without a ``k`` were made at ``default_k``)."""
+    return [r for r in rows if float(r.get("k", default_k)) == float(k)]
 
 
 def _load_state(path: Path) -> dict[str, Any]:
