@@ -6,6 +6,10 @@ from typing import Any
 
 from mergekit_dpt.study.results import MethodResult, StudyResult
 
+# A study of a few batches per stage (tests/study/test_pipeline.py, test_sweeps.py).
+MICRO = {"n_samples": 100, "n_test": 0, "pretrain_epochs": 1, "finetune_epochs": 1, "dpt_epochs": 2, "mtl_epochs": 1,
+         "jr_epochs": 1, "max_neighbours": 4, "batch_size": 32, "analysis_k": (1.0, 10.0, 50.0)}
+
 
 def metrics(plan: float = 0.5, pred: float = 0.4, col: float = 0.1, **extra: float) -> dict[str, float]:
     """A full MotionMetrics dict; every other metric follows ``plan`` / ``pred``."""

@@ -3,26 +3,13 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-
 import pytest
-import torch
 
 from mergekit_dpt.study import Reporter, StudyConfig, Workspace, make_spec
 from mergekit_dpt.study import sweeps as sw
 from mergekit_dpt.study.merging import Materials
 from mergekit_dpt.study.stages import finetune_task, pretrain_base, run_dpt
-
-MICRO = {"n_samples": 100, "n_test": 0, "pretrain_epochs": 1, "finetune_epochs": 1, "dpt_epochs": 2, "mtl_epochs": 1,
-         "jr_epochs": 1, "max_neighbours": 4, "batch_size": 32, "analysis_k": (1.0, 10.0, 50.0)}
-
-
-@pytest.fixture(autouse=True)
-def one_thread() -> Iterator[None]:
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+from tests.study.helpers import MICRO
 
 
 @pytest.fixture(scope="module")
