@@ -175,7 +175,28 @@ def investigations(ws: Workspace, args: argparse.Namespace, capacity: bool) -> d
         "merge_scope": cached_json(ws.work / "investigate" / "merge_scope.json", key, lambda: merge_scope(ws)),
         "analysis_scope": cached_json(ws.work / "investigate" / "analysis_scope.json", key,
                                       lambda: analysis_scope(ws)),
+        "mass": cached_json(ws.work / "investigate" / "mass.json", key, lambda: task_vector_mass(ws)),
     }
+
+
+def task_vector_mass(ws: Workspace) -> dict[str, list[tuple[float, float]]]:
+    """The share of each seed-0 task vector's squared norm that its top-K% coordinates (whole model) hold:
+    how much of a fine-tune Sparse Merging at K keeps."""
+    from mergekit_dpt.taskvector import TaskVector
+
+    base = ws.work / "pretrained.safetensors"
+    seed0 = ws.work / "seed0"
+    sources = {"plain plan": (base, seed0 / "plan.safetensors"), "plain pred": (base, seed0 / "pred.safetensors"),
+               "DPT plan": (seed0 / "dpt" / "base.safetensors", seed0 / "dpt" / "plan.safetensors"),
+               "DPT pred": (seed0 / "dpt" / "base.safetensors", seed0 / "dpt" / "pred.safetensors")}
+    out = {}
+    for name, (b, f) in sources.items():
+        tau = TaskVector.from_checkpoints(b, f)
+        flat = torch.cat([tau[k].detach().abs().flatten().double() for k in tau.keys()])
+        energy = torch.sort(flat * flat, descending=True).values.cumsum(0)
+        out[name] = [(k, float(energy[max(1, round(k / 100 * len(flat))) - 1] / energy[-1]))
+                     for k in ws.cfg.analysis_k]
+    return out
 
 
 def table2(ws: Workspace, cfg: StudyConfig, work: Path, base: Path | None, name: str) -> Any:
@@ -349,7 +370,10 @@ def write_report(doc: dict[str, Any], claims: list[cl.Claim], figures: list[str]
                                   for r in inv["dpt_lr"]], "dpt lr"), "",
                   "### merge scope (Sparse Merging)", "", rp.sweep_table(inv["merge_scope"], "scope"), "",
                   "### analysis scope (Overlap(K) of the seed-0 materials)", "",
-                  *[f"- {line}" for line in overlap_lines(inv.get("analysis_scope", {}))], ""]
+                  *[f"- {line}" for line in overlap_lines(inv.get("analysis_scope", {}))], "",
+                  "### share of each task vector's squared norm in its top-K% coordinates (seed 0)", "",
+                  *[f"- {name}: " + ", ".join(f"K={k:g}%: {100 * v:.1f}%" for k, v in curve)
+                    for name, curve in inv.get("mass", {}).items()], ""]
         for part, title in (("capacity", "capacity: the {model} model"),
                             ("long", "longer training: {finetune_epochs} fine-tune / {dpt_epochs} DPT epochs")):
             if part in inv:
