@@ -29,7 +29,7 @@ from mergekit_dpt.study import figures as fig
 from mergekit_dpt.study import report as rp
 from mergekit_dpt.study import sweeps as sw
 from mergekit_dpt.study.merging import Evaluator, Materials, merged
-from mergekit_dpt.study.render import overlap_lines
+from mergekit_dpt.study.render import markdown_grid, overlap_lines
 from mergekit_dpt.study.run import TABLE1, TABLE2
 from mergekit_dpt.study.stages import pretrain_base
 
@@ -177,6 +177,25 @@ def investigations(ws: Workspace, args: argparse.Namespace, capacity: bool) -> d
                                       lambda: analysis_scope(ws)),
         "mass": cached_json(ws.work / "investigate" / "mass.json", key, lambda: task_vector_mass(ws)),
     }
+
+
+def alignment(ws: Workspace, seeds: int) -> list[dict[str, float]]:
+    """Per seed: the cosine of the plain plan and pred task vectors over the shared encoder, and their norms
+    (random directions in this many dimensions would give a cosine of about 0)."""
+    import re
+
+    from mergekit_dpt.motion.dpt_stage import ENCODER_SCOPE
+    from mergekit_dpt.taskvector import TaskVector
+
+    base, out = ws.work / "pretrained.safetensors", []
+    for seed in range(seeds):
+        plan, pred = (TaskVector.from_checkpoints(base, ws.work / f"seed{seed}" / f"{t}.safetensors")
+                      for t in ("plan", "pred"))
+        keys = [k for k in plan.keys() if re.match(ENCODER_SCOPE, k)]
+        a, b = (torch.cat([tv[k].detach().double().flatten() for k in keys]) for tv in (plan, pred))
+        out.append({"cosine": float(torch.dot(a, b) / (a.norm() * b.norm())), "plan_norm": float(a.norm()),
+                    "pred_norm": float(b.norm()), "coordinates": len(a)})
+    return out
 
 
 def task_vector_mass(ws: Workspace) -> dict[str, list[tuple[float, float]]]:
@@ -330,6 +349,17 @@ def both_panels(s: dict[str, Any]) -> dict[str, dict[str, list[tuple[float, floa
     return panels
 
 
+def alignment_table(per_fold: dict[str, list[dict[str, float]]]) -> str:
+    import statistics
+
+    def cell(values: list[float]) -> str:
+        return f"{statistics.fmean(values):.3f} ± {statistics.stdev(values) if len(values) > 1 else 0.0:.3f}"
+
+    body = [[fold, cell([r["cosine"] for r in rows]), cell([r["plan_norm"] for r in rows]),
+             cell([r["pred_norm"] for r in rows]), f"{rows[0]['coordinates']:,}"] for fold, rows in per_fold.items()]
+    return markdown_grid(["fold", "cos(tau_plan, tau_pred)", "norm tau_plan", "norm tau_pred", "coordinates"], body)
+
+
 def write_report(doc: dict[str, Any], claims: list[cl.Claim], figures: list[str], out: Path, name: str) -> None:
     runs = {f: [StudyResult.from_json(r) for r in rs] for f, rs in doc["runs"].items()}
     cfg = doc["config"]
@@ -342,7 +372,9 @@ def write_report(doc: dict[str, Any], claims: list[cl.Claim], figures: list[str]
              "## Skill conflict: Overlap(K) (%) over the whole model, mean ± std over seeds", "",
              "Fine-tuned (no DPT):", "", rp.overlap_table(runs, "plain"), "", "DPT materials:", "",
              rp.overlap_table(runs, "dpt"), "", "DPT materials, zeros counted as active (`--count-zeros`):", "",
-             rp.overlap_table(runs, "dpt_count_zeros"), ""]
+             rp.overlap_table(runs, "dpt_count_zeros"), "",
+             "Alignment of the plain plan and pred task vectors over the shared encoder (mean ± std over seeds):",
+             "", alignment_table(doc.get("alignment", {})), ""]
     lines.append(rp.tables_section("Table 1: all baselines", rp.fold_rows(runs, TABLE1)))
     lines.append(rp.tables_section("Table 2: each merge without and with DPT", rp.fold_rows(runs, TABLE2)))
     lines.append(rp.tables_section(f"Table 2 with Sparse Merging at K = {HIGH_K:g}%", rp.fold_rows(runs, TABLE2_HIGH),
@@ -394,12 +426,15 @@ def main() -> None:
     start, cfg, reporter = time.perf_counter(), build_config(args), Reporter()
     folds = [f for f in args.folds.split(",") if f]
     sweep_folds = [f for f in args.sweep_folds.split(",") if f in folds]
-    doc: dict[str, Any] = {"config": cfg.to_dict(), "runs": {}, "sweeps": {}, "investigations": {}}
+    doc: dict[str, Any] = {"config": cfg.to_dict(), "runs": {}, "sweeps": {}, "investigations": {}, "alignment": {}}
     for fold in sweep_folds + [f for f in folds if f not in sweep_folds]:  # sweeps first: they matter most
         ws = workspace(cfg, fold, args, reporter)
         reporter.line(f"== fold {fold}: {ws.spec.describe()}, {len(ws.splits()['train']):,} train / "
                       f"{len(ws.splits()['val']):,} val / {len(ws.test_samples()):,} test samples")
         doc["runs"][fold] = [r.to_json() for r in main_study(ws, args.seeds)]
+        doc["alignment"][fold] = cached_json(ws.work / "alignment.json",
+                                             {"seeds": args.seeds, "spec": ws.spec.to_dict()},
+                                             lambda w=ws: alignment(w, args.seeds))
         if fold in sweep_folds:
             doc["sweeps"][fold] = sweeps(ws)
             doc["investigations"][fold] = investigations(ws, args, capacity=False)
