@@ -58,6 +58,7 @@ def parse_args() -> argparse.Namespace:
     p.add_argument("--test-strides", default="univ=4", help="FOLD=N: evaluate every N-th test sample of a fold")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="override a StudyConfig field")
     p.add_argument("--capacity", default=None, help="also run Table 2 with this preset on the sweep fold (e.g. small)")
+    p.add_argument("--long-seeds", default="0", metavar="S,S,...", help="seeds of the --long runs (default: 0)")
     p.add_argument("--long", type=int, default=0, metavar="F",
                    help="also run Table 2 on the sweep fold with F times the fine-tune and DPT epochs")
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
@@ -163,7 +164,9 @@ def investigations(ws: Workspace, args: argparse.Namespace, capacity: bool) -> d
             cfg = ws.cfg.with_changes(finetune_epochs=args.long * ws.cfg.finetune_epochs,
                                       dpt_epochs=args.long * ws.cfg.dpt_epochs)
             base = ws.work / "pretrained.safetensors"
-            out["long"] = table2(ws, cfg, ws.work / f"long{args.long}", base, "table2.json")
+            seeds = [int(x) for x in args.long_seeds.split(",") if x]
+            out["long"] = [table2(ws, cfg.with_changes(seed=seed), ws.work / f"long{args.long}", base,
+                                  "table2.json" if seed == 0 else f"table2_seed{seed}.json") for seed in seeds]
         return out
     key = {"cfg": ws.cfg.to_dict(), "spec": ws.spec.to_dict()}
     return {
@@ -223,7 +226,7 @@ def table2(ws: Workspace, cfg: StudyConfig, work: Path, base: Path | None, name:
     other = Workspace(cfg, ws.spec, work, ws.reporter, ws.device, ws.cache_dir)
     key = {"cfg": cfg.to_dict(), "spec": ws.spec.to_dict()}
     raw = cached_json(work / name, key, lambda: run_study(other, base, baselines=False).to_json())
-    extra = cached_json(work / "seed0" / "high_k.json", {**key, "k": HIGH_K},
+    extra = cached_json(work / f"seed{cfg.seed}" / "high_k.json", {**key, "k": HIGH_K},
                         lambda: high_k_rows(other, base or work / "pretrained.safetensors"))
     return {**raw, "methods": raw["methods"] + extra}
 
@@ -280,6 +283,25 @@ def merge_scope(ws: Workspace) -> list[dict[str, Any]]:
     return rows
 
 
+def _results(raw: dict[str, Any] | list[dict[str, Any]]) -> list[StudyResult]:
+    """An investigation's Table-2 runs (one result, or a list of them over seeds)."""
+    return [StudyResult.from_json(r) for r in (raw if isinstance(raw, list) else [raw])]
+
+
+def _long_claims(doc: dict[str, Any]) -> dict[str, cl.Claim]:
+    """Claim (c) on the longer-training runs of the sweep folds (both K)."""
+    out = {}
+    for fold, inv in doc["investigations"].items():
+        if "long" not in inv:
+            continue
+        others = _results(inv["long"])
+        rows = {r.name: r for r in rp.aggregate(others)}
+        label = f"{fold}, {others[0].config['finetune_epochs']} epochs, {len(others)} seed(s)"
+        out[f"{label}, K={doc['config']['sm_k']:g}%"] = cl.claim_c(rows)
+        out[f"{label}, K={HIGH_K:g}%"] = cl.claim_c(rows, HIGH_SUFFIX)
+    return out
+
+
 def all_claims(doc: dict[str, Any]) -> list[cl.Claim]:
     """The claims per fold (a)-(d), on the sweep folds (e), (f), auto K and auto allocation."""
     runs = {f: [StudyResult.from_json(r) for r in rs] for f, rs in doc["runs"].items()}
@@ -290,7 +312,7 @@ def all_claims(doc: dict[str, Any]) -> list[cl.Claim]:
               for f, rs in runs.items()},
         "c": {**{f"{f}, K={doc['config']['sm_k']:g}%": cl.claim_c(rows[f]) for f in runs},
               **{f"{f}, K={HIGH_K:g}%": cl.claim_c(rows[f], HIGH_SUFFIX) for f in runs
-                 if f"DPT + SM{HIGH_SUFFIX}" in rows[f]}},
+                 if f"DPT + SM{HIGH_SUFFIX}" in rows[f]}, **_long_claims(doc)},
         "d": {f: cl.claim_d(rows[f]) for f in runs},
     }
     sweeps, k0 = doc["sweeps"], doc["config"]["sm_k"]
@@ -415,10 +437,11 @@ def write_report(doc: dict[str, Any], claims: list[cl.Claim], figures: list[str]
         for part, title in (("capacity", "capacity: the {model} model"),
                             ("long", "longer training: {finetune_epochs} fine-tune / {dpt_epochs} DPT epochs")):
             if part in inv:
-                other = StudyResult.from_json(inv[part])
-                lines += [f"### {title.format(**other.config)} (seed 0)", "",
-                          rp.markdown_table(rp.aggregate([other], (*TABLE2, *TABLE2_HIGH[-2:]))), "",
-                          *[f"- {line}" for line in overlap_lines(other.overlap)], ""]
+                others = _results(inv[part])
+                seeds = ", ".join(str(o.seed) for o in others)
+                lines += [f"### {title.format(**others[0].config)} (seed{'s' if len(others) > 1 else ''} {seeds})",
+                          "", rp.markdown_table(rp.aggregate(others, (*TABLE2, *TABLE2_HIGH[-2:]))), "",
+                          *[f"- {line}" for line in overlap_lines(others[0].overlap)], ""]
     lines += ["## Figures", "", *[f"![{f}]({f})" for f in figures if f.endswith(".png")], ""]
     (out / f"{name}.md").write_text("\n".join(lines))
     (out / f"{name}.json").write_text(json.dumps({**doc, "claims": [c.to_json() for c in claims]}, indent=1,
