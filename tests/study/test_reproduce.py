@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib.util
 import sys
+from dataclasses import replace
 from pathlib import Path
 from types import ModuleType
 from typing import Any
@@ -78,3 +79,24 @@ def test_overlap_table_per_fold() -> None:
     text = rp.overlap_table(runs, "plain")
     assert text.splitlines()[0] == "| fold | K=10% | K=50% |"
     assert "| hotel | 8.00 ± 0.00 | 35.00 ± 0.00 |" in text
+
+
+def test_long_claims_and_results(reproduce: ModuleType) -> None:
+    one, two = study(0), study(1, 0.01)
+    for run in (one, two):  # the study's K = 40% rows, named as reproduce.high_k_rows names them
+        run.methods += [replace(m, name=m.name + reproduce.HIGH_SUFFIX) for m in run.methods
+                        if m.name in ("Sparse Merging", "DPT + SM")]
+        run.config["finetune_epochs"] = 12
+    doc = {"config": {"sm_k": 1.0}, "investigations": {"hotel": {"long": [one.to_json(), two.to_json()]}}}
+    assert [r.seed for r in reproduce._results(doc["investigations"]["hotel"]["long"])] == [0, 1]
+    assert [r.seed for r in reproduce._results(one.to_json())] == [0]
+    claims = reproduce._long_claims(doc)
+    assert set(claims) == {"hotel, 12 epochs, 2 seed(s), K=1%", "hotel, 12 epochs, 2 seed(s), K=40%"}
+    assert "Sparse Merging (K=40%)" in claims["hotel, 12 epochs, 2 seed(s), K=40%"].evidence
+
+
+def test_alignment_table(reproduce: ModuleType) -> None:
+    rows = [{"cosine": 0.3, "plan_norm": 1.0, "pred_norm": 2.0, "coordinates": 1000},
+            {"cosine": 0.5, "plan_norm": 1.0, "pred_norm": 2.0, "coordinates": 1000}]
+    text = reproduce.alignment_table({"hotel": rows})
+    assert "| hotel | 0.400 ± 0.141 | 1.000 ± 0.000 | 2.000 ± 0.000 | 1,000 |" in text
