@@ -123,13 +123,21 @@ def main_study(ws: Workspace, seeds: int) -> list[StudyResult]:
     return runs
 
 
+def seed_materials(work: Path, seed: int = 0, base: Path | None = None) -> tuple[Materials, Materials]:
+    """The plain fine-tunes (against ``base``, default the work folder's pretrained model) and the DPT
+    materials that :func:`run_study` left in ``work/seed<seed>``."""
+    seed_dir = work / f"seed{seed}"
+    base = base or work / "pretrained.safetensors"
+    plain = Materials(base, seed_dir / "plan.safetensors", seed_dir / "pred.safetensors", False)
+    return plain, Materials.from_dpt(seed_dir / "dpt")
+
+
 def high_k_rows(ws: Workspace, base: Path) -> list[dict[str, Any]]:
     """Sparse Merging and DPT + SM of one seed's materials at K = HIGH_K (rows named "... (K=40%)")."""
-    seed_dir = ws.work / f"seed{ws.cfg.seed}"
-    plain = Materials(base, seed_dir / "plan.safetensors", seed_dir / "pred.safetensors", False)
+    plain, dpt = seed_materials(ws.work, ws.cfg.seed, base)
     ev = Evaluator(base, ws.evaluate, ws.device)
     rows = []
-    for name, materials in (("Sparse Merging", plain), ("DPT + SM", Materials.from_dpt(seed_dir / "dpt"))):
+    for name, materials in (("Sparse Merging", plain), ("DPT + SM", dpt)):
         metrics = ev(merged("sparse", materials, k=HIGH_K)).to_dict()
         rows.append(MethodResult(f"{name}{HIGH_SUFFIX}", "method", materials.dpt, metrics,
                                  {"method": "sparse", "k": HIGH_K}).__dict__)
@@ -137,9 +145,8 @@ def high_k_rows(ws: Workspace, base: Path) -> list[dict[str, Any]]:
 
 
 def sweeps(ws: Workspace) -> dict[str, Any]:
-    base = ws.work / "pretrained.safetensors"
-    plain = Materials(base, ws.work / "seed0" / "plan.safetensors", ws.work / "seed0" / "pred.safetensors", False)
-    dpt = Materials.from_dpt(ws.work / "seed0" / "dpt")
+    plain, dpt = seed_materials(ws.work)
+    base = plain.base
     key = {"cfg": ws.cfg.to_dict(), "spec": ws.spec.to_dict()}
     ks = sweep_ks(ws.cfg)
     out: dict[str, Any] = {"ks": ks}
@@ -185,19 +192,16 @@ def investigations(ws: Workspace, args: argparse.Namespace, capacity: bool) -> d
 def alignment(ws: Workspace, seeds: int) -> list[dict[str, float]]:
     """Per seed: the cosine of the plain plan and pred task vectors over the shared encoder, and their norms
     (random directions in this many dimensions would give a cosine of about 0)."""
-    import re
-
+    from mergekit_dpt.analysis import analyze
     from mergekit_dpt.motion.dpt_stage import ENCODER_SCOPE
-    from mergekit_dpt.taskvector import TaskVector
 
-    base, out = ws.work / "pretrained.safetensors", []
+    out = []
     for seed in range(seeds):
-        plan, pred = (TaskVector.from_checkpoints(base, ws.work / f"seed{seed}" / f"{t}.safetensors")
-                      for t in ("plan", "pred"))
-        keys = [k for k in plan.keys() if re.match(ENCODER_SCOPE, k)]
-        a, b = (torch.cat([tv[k].detach().double().flatten() for k in keys]) for tv in (plan, pred))
-        out.append({"cosine": float(torch.dot(a, b) / (a.norm() * b.norm())), "plan_norm": float(a.norm()),
-                    "pred_norm": float(b.norm()), "coordinates": len(a)})
+        plain, _ = seed_materials(ws.work, seed)
+        report = analyze([plain.plan, plain.pred], base=plain.base, names=["plan", "pred"], k=[50.0],
+                         include=ENCODER_SCOPE)
+        out.append({"cosine": report.cosine[0][1], "plan_norm": report.norms["plan"],
+                    "pred_norm": report.norms["pred"], "coordinates": report.num_params})
     return out
 
 
@@ -206,18 +210,14 @@ def task_vector_mass(ws: Workspace) -> dict[str, list[tuple[float, float]]]:
     how much of a fine-tune Sparse Merging at K keeps."""
     from mergekit_dpt.taskvector import TaskVector
 
-    base = ws.work / "pretrained.safetensors"
-    seed0 = ws.work / "seed0"
-    sources = {"plain plan": (base, seed0 / "plan.safetensors"), "plain pred": (base, seed0 / "pred.safetensors"),
-               "DPT plan": (seed0 / "dpt" / "base.safetensors", seed0 / "dpt" / "plan.safetensors"),
-               "DPT pred": (seed0 / "dpt" / "base.safetensors", seed0 / "dpt" / "pred.safetensors")}
     out = {}
-    for name, (b, f) in sources.items():
-        tau = TaskVector.from_checkpoints(b, f)
-        flat = torch.cat([tau[k].detach().abs().flatten().double() for k in tau.keys()])
-        energy = torch.sort(flat * flat, descending=True).values.cumsum(0)
-        out[name] = [(k, float(energy[max(1, round(k / 100 * len(flat))) - 1] / energy[-1]))
-                     for k in ws.cfg.analysis_k]
+    for label, materials in zip(("plain", "DPT"), seed_materials(ws.work)):
+        for task in ("plan", "pred"):
+            tau = TaskVector.from_checkpoints(materials.base, materials.task(task))
+            flat = torch.cat([tau[k].detach().abs().flatten().double() for k in tau.keys()])
+            energy = torch.sort(flat * flat, descending=True).values.cumsum(0)
+            out[f"{label} {task}"] = [(k, float(energy[max(1, round(k / 100 * len(flat))) - 1] / energy[-1]))
+                                      for k in ws.cfg.analysis_k]
     return out
 
 
@@ -236,9 +236,7 @@ def analysis_scope(ws: Workspace) -> dict[str, Any]:
     from mergekit_dpt.analysis import analyze
     from mergekit_dpt.motion.dpt_stage import ENCODER_SCOPE
 
-    base = ws.work / "pretrained.safetensors"
-    plain = Materials(base, ws.work / "seed0" / "plan.safetensors", ws.work / "seed0" / "pred.safetensors", False)
-    dpt = Materials.from_dpt(ws.work / "seed0" / "dpt")
+    plain, dpt = seed_materials(ws.work)
     ks = list(ws.cfg.analysis_k)
     return {f"{name}, encoder only": analyze([m.plan, m.pred], base=m.base, names=["plan", "pred"], k=ks,
                                              include=ENCODER_SCOPE).to_json()
@@ -270,17 +268,20 @@ def pretraining(ws: Workspace) -> list[dict[str, Any]]:
 
 def merge_scope(ws: Workspace) -> list[dict[str, Any]]:
     """Sparse Merging with the top-K over the whole model (the paper) or per tensor."""
-    base = ws.work / "pretrained.safetensors"
-    ev = Evaluator(base, ws.evaluate, ws.device)
+    plain, dpt = seed_materials(ws.work)
+    ev = Evaluator(plain.base, ws.evaluate, ws.device)
     reference = ev(ev.base_state)
-    plain = Materials(base, ws.work / "seed0" / "plan.safetensors", ws.work / "seed0" / "pred.safetensors", False)
-    dpt = Materials.from_dpt(ws.work / "seed0" / "dpt")
     rows = []
     for scope in ("global", "tensor"):
         for name, materials in (("plain", plain), ("DPT", dpt)):
             state = merged("sparse", materials, k=ws.cfg.sm_k, scope=scope)
             rows.append(sw.row(f"{name}, {scope} top-K", ev(state), reference))
     return rows
+
+
+def _runs(doc: dict[str, Any]) -> dict[str, list[StudyResult]]:
+    """The main study's results per fold."""
+    return {fold: [StudyResult.from_json(r) for r in rs] for fold, rs in doc["runs"].items()}
 
 
 def _results(raw: dict[str, Any] | list[dict[str, Any]]) -> list[StudyResult]:
@@ -304,7 +305,7 @@ def _long_claims(doc: dict[str, Any]) -> dict[str, cl.Claim]:
 
 def all_claims(doc: dict[str, Any]) -> list[cl.Claim]:
     """The claims per fold (a)-(d), on the sweep folds (e), (f), auto K and auto allocation."""
-    runs = {f: [StudyResult.from_json(r) for r in rs] for f, rs in doc["runs"].items()}
+    runs = _runs(doc)
     rows = {f: {r.name: r for r in rp.aggregate(rs)} for f, rs in runs.items()}
     per = {
         "a": {f: cl.claim_a([r.overlap["plain"] for r in rs]) for f, rs in runs.items()},
@@ -337,7 +338,7 @@ def _auto_row(rows: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def draw(doc: dict[str, Any], out: Path) -> list[str]:
-    runs = {f: [StudyResult.from_json(r) for r in rs] for f, rs in doc["runs"].items()}
+    runs = _runs(doc)
     curves = {}
     for fold, rs in runs.items():
         curves[f"{fold}, no DPT"] = cl.mean_curve([r.overlap["plain"] for r in rs])
@@ -388,7 +389,7 @@ def _run_minutes(runs: dict[str, list[StudyResult]]) -> str:
 
 
 def write_report(doc: dict[str, Any], claims: list[cl.Claim], figures: list[str], out: Path, name: str) -> None:
-    runs = {f: [StudyResult.from_json(r) for r in rs] for f, rs in doc["runs"].items()}
+    runs = _runs(doc)
     cfg = doc["config"]
     where = "the built-in simulator" if cfg["data"] == "synthetic" else "ETH/UCY"
     lines = [f"# DPT paper reproduction on {where} ({cfg['model']} model)", "",

@@ -69,3 +69,12 @@ def format_names(names: Sequence[str], limit: int = 8) -> str:
     shown = ", ".join(repr(n) for n in names[:limit])
     rest = len(names) - limit
     return f"{shown} (and {rest} more)" if rest > 0 else shown
+
+
+def reject_unknown(given: Iterable[str], known: Iterable[str], what: str) -> None:
+    """Raise :class:`ParameterError` naming the ``given`` names not in ``known`` (``what``: e.g. "StudyConfig
+    field(s)"), with the known ones listed."""
+    names = sorted(set(known))
+    unknown = sorted(set(given) - set(names))
+    if unknown:
+        raise ParameterError(f"unknown {what} {unknown}; known: {names}")

@@ -33,7 +33,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from mergekit_dpt.errors import DataError, ParameterError
+from mergekit_dpt.errors import DataError, ParameterError, reject_unknown
 from mergekit_dpt.motion.data.samples import MotionBatch
 
 CUE_DIMS: dict[str, int] = {"box2d": 4, "box3d": 4, "pose2d": 2, "pose3d": 3}  # features per token
@@ -84,10 +84,7 @@ class MotionConfig:
 
     @classmethod
     def from_dict(cls, raw: dict[str, Any]) -> MotionConfig:
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(raw) - known)
-        if unknown:
-            raise ParameterError(f"unknown MotionConfig key(s) {unknown}; known: {sorted(known)}")
+        reject_unknown(raw, (f.name for f in fields(cls)), "MotionConfig key(s)")
         values = dict(raw)
         if "cues" in values:
             values["cues"] = tuple(values["cues"])

@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
-from mergekit_dpt.errors import ParameterError
+from mergekit_dpt.errors import ParameterError, reject_unknown
 from mergekit_dpt.motion.losses import FORECASTER_TERMS
 from mergekit_dpt.motion.model import PRESETS
 
@@ -102,10 +102,7 @@ class StudyConfig:
 
     @classmethod
     def from_dict(cls, raw: dict[str, Any]) -> StudyConfig:
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(raw) - known)
-        if unknown:
-            raise ParameterError(f"unknown StudyConfig field(s) {unknown}; known: {sorted(known)}")
+        reject_unknown(raw, (f.name for f in fields(cls)), "StudyConfig field(s)")
         values = dict(raw)
         for name in ("analysis_k", "group_k"):
             if name in values:

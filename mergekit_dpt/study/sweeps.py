@@ -17,6 +17,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from mergekit_dpt.motion.checkpoint import load_model
 from mergekit_dpt.motion.metrics import MotionMetrics
 from mergekit_dpt.motion.scoring import relative_score
 from mergekit_dpt.study.merging import Evaluator, Materials, merged
@@ -54,7 +55,7 @@ def dpt_sweep(ws: Workspace, base: Path, name: str, values: Sequence[Any] | None
         folder = _folder(ws, name, value)
         summary = run_dpt(ws, base, folder, **{name: value})
         materials = Materials.from_dpt(folder)
-        single = {t: ev(_load_state(materials.task(t))).to_dict() for t in ("plan", "pred")}
+        single = {t: ws.evaluate(load_model(materials.task(t), ws.device)).to_dict() for t in ("plan", "pred")}
         for k in ks or (ws.cfg.sm_k,):
             metrics = ev(merged("sparse", materials, k=k))
             out.append(row(value, metrics, reference, k=k, shares=summary.shares, probe=summary.probe,
@@ -65,13 +66,6 @@ def dpt_sweep(ws: Workspace, base: Path, name: str, values: Sequence[Any] | None
 def at_k(rows: Sequence[dict[str, Any]], k: float, default_k: float) -> list[dict[str, Any]]:
     """The rows of a :func:`dpt_sweep` made at ``k`` (rows without a ``k`` were made at ``default_k``)."""
     return [r for r in rows if float(r.get("k", default_k)) == float(k)]
-
-
-def _load_state(path: Path) -> dict[str, Any]:
-    from mergekit_dpt.io import open_checkpoint
-
-    with open_checkpoint(path) as ckpt:
-        return {k: ckpt.get_tensor(k) for k in ckpt.keys()}
 
 
 def k_sweep(ws: Workspace, plain: Materials, dpt: Materials, ks: Sequence[float] = K_SWEEP) -> dict[str, Any]:
