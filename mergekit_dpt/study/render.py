@@ -28,34 +28,31 @@ def rich_table(rows: Sequence[Row], title: str = "", digits: int = 4) -> Any:
     """A :class:`rich.table.Table` of the rows, the best value per metric in bold."""
     from rich.table import Table
 
-    best = best_values(rows)
     table = Table(title=title or None, title_justify="left")
     table.add_column("method", justify="left")
     for metric in COLUMNS:
         table.add_column(LABELS[metric], justify="right", style="dim" if metric == "gt_collision_rate" else None)
-    for row in rows:
-        cells = []
-        for metric in COLUMNS:
-            text = cell(row, metric, digits)
-            cells.append(f"[bold]{text}[/bold]" if is_best(row, metric, best) else text)
-        name = row.name if row.kind == "method" else f"[italic]{row.name}[/italic]"
+    for name, cells in _styled(rows, COLUMNS, digits, "[bold]{}[/bold]", "[italic]{}[/italic]"):
         table.add_row(name, *cells)
     return table
 
 
 def markdown_table(rows: Sequence[Row], digits: int = 4, columns: Sequence[str] = COLUMNS) -> str:
     """A markdown table (bold best per metric among methods; references in italics)."""
-    best = best_values(rows)
     head = "| method | " + " | ".join(LABELS[c] for c in columns) + " |"
     lines = [head, "|---|" + "---:|" * len(columns)]
-    for row in rows:
-        cells = []
-        for metric in columns:
-            text = cell(row, metric, digits)
-            cells.append(f"**{text}**" if is_best(row, metric, best) else text)
-        name = row.name if row.kind == "method" else f"*{row.name}*"
-        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    lines += [f"| {name} | " + " | ".join(cells) + " |"
+              for name, cells in _styled(rows, columns, digits, "**{}**", "*{}*")]
     return "\n".join(lines)
+
+
+def _styled(rows: Sequence[Row], columns: Sequence[str], digits: int, bold: str, italic: str
+            ) -> list[tuple[str, list[str]]]:
+    """Each row's name (``italic`` for references) and cells (``bold`` for the best per metric among methods)."""
+    best = best_values(rows)
+    return [(row.name if row.kind == "method" else italic.format(row.name),
+             [bold.format(cell(row, m, digits)) if is_best(row, m, best) else cell(row, m, digits) for m in columns])
+            for row in rows]
 
 
 def markdown_grid(header: Sequence[str], body: Sequence[Sequence[Any]], digits: int = 4) -> str:
