@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
 
+import pytest
 import torch
 
 from mergekit_dpt.io import save_file
@@ -31,3 +33,13 @@ def perturb(model: dict[str, torch.Tensor], seed: int, scale: float = 0.01) -> d
     gen = torch.Generator().manual_seed(seed)
     return {k: v + scale * torch.randn(v.shape, generator=gen) if v.is_floating_point() else v.clone()
             for k, v in model.items()}
+
+
+@pytest.fixture(autouse=True)
+def one_torch_thread() -> Iterator[None]:
+    """One intra-op torch thread, restored afterwards: tiny models train several times faster so on a
+    shared 2-core machine. A folder's conftest.py imports it to apply it to that folder."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
