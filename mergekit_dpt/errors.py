@@ -71,6 +71,14 @@ def format_names(names: Sequence[str], limit: int = 8) -> str:
     return f"{shown} (and {rest} more)" if rest > 0 else shown
 
 
+def split_items(text: str, option: str) -> list[str]:
+    """``"1,10,25"`` -> its items, stripped; an empty item (``"1,,10"``, a trailing comma) is an error."""
+    items = [item.strip() for item in text.split(",")]
+    if any(not item for item in items):
+        raise ParameterError(f"{option} has an empty item in {text!r}; separate the values with single commas")
+    return items
+
+
 def reject_unknown(given: Iterable[str], known: Iterable[str], what: str) -> None:
     """Raise :class:`ParameterError` naming the ``given`` names not in ``known`` (``what``: e.g. "StudyConfig
     field(s)"), with the known ones listed."""

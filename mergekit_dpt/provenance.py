@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import sys
 import time
 from collections.abc import Mapping
@@ -20,6 +21,16 @@ def tool_version() -> str:
         return "0+unknown"
 
 
+def command_line() -> str:
+    """The command that made an output, with the tool named by its name, not its install path."""
+    if not sys.argv or not sys.argv[0]:
+        return ""
+    tool = os.path.basename(sys.argv[0])
+    if tool in ("__main__.py", "-m", "-c") or (tool.endswith(".py") and "mergekit_dpt" in sys.argv[0]):
+        tool = "dptmerge"
+    return " ".join([tool, *sys.argv[1:]])
+
+
 def provenance(kind: str, **fields: Any) -> dict[str, str]:
     """A safetensors metadata dict: ``{"mergekit_dpt": json}`` plus ``format: pt``.
 
@@ -30,7 +41,7 @@ def provenance(kind: str, **fields: Any) -> dict[str, str]:
         "kind": kind,
         "tool": "mergekit_dpt",
         "version": tool_version(),
-        "command": " ".join(sys.argv) if sys.argv and sys.argv[0] else "",
+        "command": command_line(),
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
     record.update(fields)
@@ -44,6 +55,6 @@ def read_provenance(meta: Mapping[str, str]) -> dict[str, Any] | None:
         return None
     try:
         value = json.loads(raw)
-    except json.JSONDecodeError:
+    except (json.JSONDecodeError, RecursionError):  # metadata is untrusted text
         return None
     return value if isinstance(value, dict) else None

@@ -16,7 +16,7 @@ from mergekit_dpt.analysis.overlap import (
     thresholds_for,
 )
 from mergekit_dpt.analysis.report import AnalysisReport
-from mergekit_dpt.errors import ParameterError
+from mergekit_dpt.errors import ParameterError, split_items
 from mergekit_dpt.select import TieRule, check_percent
 from mergekit_dpt.select.radix import scope_sizes
 from mergekit_dpt.taskvector import TaskVector
@@ -30,7 +30,7 @@ def parse_k_list(values: str | Sequence[float]) -> list[float]:
     """``"1,10,25,50"`` or a sequence, validated to (0, 100], sorted, de-duplicated."""
     if isinstance(values, str):
         try:
-            items = [float(v) for v in values.split(",") if v.strip()]
+            items = [float(v) for v in split_items(values, "--k")]
         except ValueError:
             raise ParameterError(
                 f"--k expects comma-separated percentages such as 1,10,25,50, got {values!r}"

@@ -7,6 +7,7 @@ from typing import Any
 
 from mergekit_dpt.analysis.report import AnalysisReport
 from mergekit_dpt.errors import MergekitDPTError
+from mergekit_dpt.io.owned_files import write_figure
 
 _TASK_COLORS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#9467bd", "#17becf", "#bcbd22", "#8c564b", "#e377c2")
 _CONFLICT = "#d62728"
@@ -62,5 +63,5 @@ def plot_report(report: AnalysisReport, path: str | os.PathLike[str]) -> None:
     curve.legend(fontsize=7)
     fig.suptitle(" vs ".join(report.tasks) + f" ({report.num_params:,} coordinates, scope {report.scope})", fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    write_figure(fig, path)
     plt.close(fig)

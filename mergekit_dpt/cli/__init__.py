@@ -1,8 +1,9 @@
 """The ``dptmerge`` command group.
 
 One module per command; each is imported only when its command runs, so ``dptmerge --help`` stays
-fast. Results go to stdout (``--json`` where offered), progress and warnings to stderr. Exit status:
-0 success, 1 a user-facing error (``Error: ...``), 2 a usage error.
+fast. Results go to stdout (``--json`` where offered), progress and warnings to stderr (one
+``Warning: ...`` line each). Exit status: 0 success, 1 a user-facing error (``Error: ...``, one line),
+2 a usage error, 128 + N after signal N (Ctrl-C, SIGTERM, SIGHUP: the output being written is discarded).
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from typing import Any
 
 import click
 
+from mergekit_dpt.cli import guard
 from mergekit_dpt.errors import MergekitDPTError
 
 # name -> (module, attribute, one-line help shown by ``dptmerge --help``)
@@ -55,10 +57,18 @@ class LazyGroup(click.Group):
                 formatter.write_dl(rows)
 
     def invoke(self, ctx: click.Context) -> Any:
-        try:
-            return super().invoke(ctx)
-        except MergekitDPTError as exc:
-            raise click.ClickException(str(exc)) from exc
+        with guard.clean_warnings(), guard.abort_on_signals():
+            try:
+                return super().invoke(ctx)
+            except MergekitDPTError as exc:
+                raise click.ClickException(guard.one_line(str(exc))) from exc
+            except OSError as exc:  # an input the OS will not give us (permissions, I/O errors)
+                where = f"{exc.filename}: " if exc.filename else ""
+                raise click.ClickException(guard.one_line(f"{where}{exc.strerror or exc}")) from exc
+            except KeyboardInterrupt as exc:
+                message, code = guard.abort_message(exc)
+                click.echo(message, err=True)
+                ctx.exit(code)
 
     @staticmethod
     def _available(name: str) -> bool:

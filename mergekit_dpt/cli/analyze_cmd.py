@@ -65,6 +65,11 @@ def analyze(
         from mergekit_dpt.analysis.plot import require_matplotlib
 
         require_matplotlib()
+        from pathlib import Path
+
+        from mergekit_dpt.io.owned_files import check_owned
+
+        check_owned(Path(plot))  # refused before the analysis runs, not after
     with progress_bar("analysing", quiet) as update:
         report = run_analyze(
             list(inputs), base=base, names=task_names, k=percents, scope=scope, rule=rule, groups=list(groups),

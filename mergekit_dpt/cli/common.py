@@ -46,6 +46,14 @@ def allow_flags(func: F) -> F:
     return func
 
 
+def overwrite_flag(func: F) -> F:
+    return click.option(
+        "--overwrite", is_flag=True,
+        help="Replace an existing output that mergekit_dpt did not write (it is moved to NAME.replaced-TIME, "
+             "never deleted). Outputs of this toolkit are replaced without it; inputs never are.",
+    )(func)
+
+
 def quiet_flag(func: F) -> F:
     return click.option("-q", "--quiet", is_flag=True, help="No progress bar on stderr.")(func)
 

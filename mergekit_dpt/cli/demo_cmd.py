@@ -68,15 +68,16 @@ def _run(cfg: Any, root: Path, reporter: Any, device: str) -> Any:
 
 
 def _write_outputs(result: Any, out: Path) -> list[str]:
+    from mergekit_dpt.io.owned_files import write_owned
     from mergekit_dpt.study import aggregate
     from mergekit_dpt.study import figures as fig
     from mergekit_dpt.study.render import markdown_table, overlap_lines
 
-    (out / "results.json").write_text(json.dumps(result.to_json(), indent=2, default=str) + "\n")
+    write_owned(out / "results.json", json.dumps(result.to_json(), indent=2, default=str) + "\n")
     table = markdown_table(aggregate([result]))
     lines = [f"# dptmerge demo ({result.config['mode']}), {result.data}, seed {result.seed}", "", table, ""]
     lines += [f"- {line}" for line in overlap_lines(result.overlap)]
-    (out / "table.md").write_text("\n".join(lines) + "\n")
+    write_owned(out / "table.md", "\n".join(lines) + "\n")
     log = result.dpt.get("mask_evolution") or []
     jobs = {"overlap.png": lambda p: fig.overlap_figure(result.overlap, p),
             "groups.png": lambda p: fig.groups_figure(result.overlap, result.config["group_k"], p)}

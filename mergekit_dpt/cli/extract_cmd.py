@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import click
 
-from mergekit_dpt.cli.common import allow_flags, echo_json, include_exclude, progress_bar, quiet_flag, stderr_console
+from mergekit_dpt.cli.common import allow_flags, echo_json, include_exclude, overwrite_flag, progress_bar, quiet_flag
 
 
 @click.command("extract")
@@ -20,6 +20,7 @@ from mergekit_dpt.cli.common import allow_flags, echo_json, include_exclude, pro
 )
 @include_exclude
 @allow_flags
+@overwrite_flag
 @quiet_flag
 @click.option("--json", "as_json", is_flag=True, help="Print a JSON summary on stdout.")
 def extract(
@@ -31,6 +32,7 @@ def extract(
     exclude: str | None,
     allow_missing: bool,
     allow_nonfinite: bool,
+    overwrite: bool,
     quiet: bool,
     as_json: bool,
 ) -> None:
@@ -46,7 +48,7 @@ def extract(
         summary = run_extract(
             base, finetuned, output, dtype=dtype, include=include, exclude=exclude,
             allow_missing=allow_missing, allow_nonfinite=allow_nonfinite,
-            progress=lambda done, total: update(done, total),
+            progress=lambda done, total: update(done, total), overwrite=overwrite,
         )
     if as_json:
         echo_json({
@@ -57,6 +59,3 @@ def extract(
         return
     click.echo(f"wrote {summary.output[0]}: {summary.tensors} tensors, {summary.num_params:,} coordinates, "
                f"|tau| max {summary.max_abs:.4g}, norm {summary.norm:.4g}")
-    if summary.skipped:
-        stderr_console().print(f"[yellow]left out {len(summary.skipped)} tensor(s) not in every input "
-                               f"(--allow-missing): {', '.join(summary.skipped[:8])}[/yellow]")

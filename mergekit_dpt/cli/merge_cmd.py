@@ -9,9 +9,9 @@ from typing import Any
 
 import click
 
-from mergekit_dpt.cli.common import echo_json, include_exclude, quiet_flag, stderr_console
+from mergekit_dpt.cli.common import echo_json, include_exclude, overwrite_flag, quiet_flag, stderr_console
 
-DTYPE_CHOICES = ["same", "float32", "bfloat16", "float16"]
+DTYPE_CHOICES = ["same", "float32", "float64", "bfloat16", "float16"]
 
 
 def _pairs(values: tuple[str, ...], option: str, what: str) -> dict[str, str]:
@@ -76,7 +76,12 @@ def _progress(quiet: bool) -> Iterator[Callable[[Any], None] | None]:
 @click.option("--max-shard-size", metavar="SIZE", help="Shard size of folder outputs, e.g. 2GB (default 5GB).")
 @include_exclude
 @click.option("--allow-missing", is_flag=True,
-              help="Copy tensors that not every input holds from the base (recorded in the output metadata).")
+              help="Copy tensors that not every input holds from the base, leave out tensors the base lacks "
+                   "(each named on stderr and recorded in the output metadata).")
+@click.option("--allow-nonfinite", is_flag=True,
+              help="Merge NaN/Inf input values, and write merged or cast tensors that overflow (with a warning "
+                   "giving the counts, recorded in the metadata) instead of refusing.")
+@overwrite_flag
 @click.option("--threads", type=click.IntRange(min=1), default=1, show_default=True,
               help="torch threads. The work is chunked and memory-bound; one thread avoids oversubscription.")
 @quiet_flag
@@ -85,8 +90,8 @@ def merge(inputs: tuple[str, ...], method: str | None, base: str | None, output:
           k: str | None, k_candidates: str | None, score: str | None, lam: float | None, weights: str | None,
           params: tuple[str, ...], masks: tuple[str, ...],
           names: str | None, task_vectors: bool, seed: int | None, dtype: str | None, max_shard_size: str | None,
-          include: str | None, exclude: str | None, allow_missing: bool, threads: int, quiet: bool,
-          as_json: bool) -> None:
+          include: str | None, exclude: str | None, allow_missing: bool, allow_nonfinite: bool, overwrite: bool,
+          threads: int, quiet: bool, as_json: bool) -> None:
     """Merge INPUTS (fine-tuned checkpoints or task vectors) onto --base with --method.
 
     \b
@@ -125,7 +130,13 @@ def merge(inputs: tuple[str, ...], method: str | None, base: str | None, output:
         raise click.UsageError("--k auto needs --score MODULE:FUNCTION (or --score motion)")
     if not auto and (score is not None or k_candidates is not None):
         raise click.UsageError("--score and --k-candidates only go with --k auto")
+    if auto:
+        from mergekit_dpt.merge.auto import parse_candidates
+
+        parse_candidates(k_candidates)  # validated before any file is read
     job["auto"] = (score, k_candidates) if auto else None
+    job["allow_nonfinite"] = allow_nonfinite or bool(job.get("allow_nonfinite", False))
+    job["overwrite"] = overwrite  # never from a recipe: a shared recipe must not replace a user's files
     _run(job, task_vectors or job.pop("task_vectors", False), include or job.pop("include", None),
          exclude or job.pop("exclude", None), allow_missing or job.pop("allow_missing", False), quiet, as_json)
 
@@ -145,6 +156,7 @@ def _from_recipe(path: str, raw: dict[str, Any], output: str | None, dtype: str 
         "dtype": dtype or opts.get("dtype", "same"), "max_shard_size": max_shard_size or opts.get("max_shard_size"),
         "include": opts.get("include"), "exclude": opts.get("exclude"),
         "allow_missing": bool(opts.get("allow_missing", False)), "task_vectors": bool(opts.get("task_vectors", False)),
+        "allow_nonfinite": bool(opts.get("allow_nonfinite", False)),
     }
 
 
@@ -158,9 +170,11 @@ def _run(job: dict[str, Any], task_vectors: bool, include: str | None, exclude: 
         job["params"]["k"] = chosen.best
     result = run_merge(job["method"], job["base"], job["inputs"], names=job["names"], weights=job["weights"],
                        masks=job["masks"], seed=job["seed"], dtype=job["dtype"], task_vectors=task_vectors,
-                       allow_missing=allow_missing, include=include, exclude=exclude, **job["params"])
+                       allow_missing=allow_missing, include=include, exclude=exclude,
+                       allow_nonfinite=job["allow_nonfinite"], **job["params"])
     with _progress(quiet or as_json) as progress:
-        summary = result.save(job["output"], max_shard_size=job["max_shard_size"], progress=progress)
+        summary = result.save(job["output"], max_shard_size=job["max_shard_size"], progress=progress,
+                              overwrite=job["overwrite"])
     if as_json:
         payload = summary.to_json()
         if chosen is not None:
@@ -173,9 +187,6 @@ def _run(job: dict[str, Any], task_vectors: bool, include: str | None, exclude: 
     click.echo(f"merged {summary.tensors_merged} tensors ({summary.num_params:,} parameters) with "
                f"{summary.method} into {summary.output[0] if len(summary.output) == 1 else job['output']} "
                f"in {summary.seconds:.2f} s")
-    if summary.skipped:
-        stderr_console().print(f"[yellow]copied {len(summary.skipped)} tensor(s) that not every input holds from "
-                               f"the base (--allow-missing): {', '.join(summary.skipped[:8])}[/yellow]")
 
 
 def _choose_k(job: dict[str, Any], task_vectors: bool, include: str | None, exclude: str | None,

@@ -32,6 +32,7 @@ from torch import nn
 from mergekit_dpt.analysis.groups import GroupRules, assign_groups
 from mergekit_dpt.dpt import distributed as ddp
 from mergekit_dpt.dpt.masks import bits, save_mask_file
+from mergekit_dpt.io.owned_files import write_owned
 from mergekit_dpt.provenance import provenance
 
 
@@ -168,6 +169,4 @@ def _pairwise_overlap(
 
 
 def _write_text(path: Path, text: str) -> None:
-    temp = path.with_name(f".{path.name}.tmp")
-    temp.write_text(text, encoding="utf-8")
-    os.replace(temp, path)
+    write_owned(path, text)

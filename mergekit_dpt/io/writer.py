@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import warnings
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from types import TracebackType
@@ -18,9 +19,9 @@ from types import TracebackType
 import torch
 
 from mergekit_dpt.errors import OutputError, ParameterError, format_names
-from mergekit_dpt.io import atomic
+from mergekit_dpt.io import atomic, ownership
 from mergekit_dpt.io.info import TensorInfo
-from mergekit_dpt.io.locate import SAFE_INDEX
+from mergekit_dpt.io.locate import SAFE_INDEX, WEIGHT_SUFFIXES
 from mergekit_dpt.io.plan import assign_shards, data_layout, reserve_size, shard_names
 from mergekit_dpt.io.rawio import byte_view, copy_range, require_little_endian, write_all
 from mergekit_dpt.io.safetensors_format import encode_header, pack_header
@@ -95,7 +96,10 @@ class CheckpointWriter:
     Every shard carries ``metadata``. Use it as a context manager: leaving the block normally
     commits (every spec must have been written), any exception - KeyboardInterrupt included -
     aborts and removes every temp file, leaving an old target untouched. A target that is, lies in,
-    or (for a folder) contains a ``protect`` path is refused before anything is written.
+    or (for a folder) contains a ``protect`` path is refused before anything is written, and so is an
+    existing target that this toolkit did not write (see :mod:`mergekit_dpt.io.ownership`) unless
+    ``overwrite``: it is then moved aside to ``<name>.replaced-<time>`` (``replaced``), never deleted.
+    Temp files that killed runs left beside the target are removed first (with a warning).
     """
 
     def __init__(
@@ -107,16 +111,20 @@ class CheckpointWriter:
         max_shard_size: int | str | None = None,
         protect: Iterable[str | os.PathLike[str]] = (),
         copy_files: Iterable[str | os.PathLike[str]] = (),
+        overwrite: bool = False,
     ) -> None:
         require_little_endian(OutputError)
         self.path = Path(os.fspath(path))
         self._folder = not self.path.name.lower().endswith(".safetensors")
+        _check_suffix(self.path)
         self._specs = _check_specs(specs, self.path)
         self._metadata = _check_metadata(metadata or {})
         limit = None if max_shard_size is None else parse_size(max_shard_size)
         self._groups = assign_shards(list(self._specs.values()), limit)
         self._copy = _check_copy_files(copy_files, self._folder, self.path)
         self._protect = tuple(protect)
+        self._overwrite = overwrite
+        self._metadata.update(ownership.stamp(self._output_names()))
         total = sum(i.nbytes for i in self._specs.values())
         if not self._folder and limit is not None and total > limit:
             raise OutputError(
@@ -130,11 +138,23 @@ class CheckpointWriter:
         self._shards: list[_Shard] = []
         self._shard_of: dict[str, _Shard] = {}
         self._written: set[str] = set()
+        self._lock = -1
         self.files: list[Path] = []  # the final paths, filled in by a successful commit
+        self.replaced: Path | None = None  # where a foreign old target was moved (overwrite only)
 
-    def _check_target(self) -> None:
+    def _output_names(self) -> list[str] | None:
+        if not self._folder:
+            return None
+        names = shard_names(len(self._groups))
+        return [*names, *([SAFE_INDEX] if len(names) > 1 else []), *(p.name for p in self._copy)]
+
+    def _check_target(self) -> str | None:
+        """Refuse a protected or foreign target; returns why it is foreign when ``overwrite`` allows it."""
         atomic.check_protected(self.path, self._protect, folder=self._folder)
-        atomic.check_replaceable(self.path, folder=self._folder, allowed_names=[p.name for p in self._copy])
+        foreign = atomic.check_replaceable(self.path, folder=self._folder)
+        if foreign is not None and not self._overwrite:
+            raise atomic.refuse_foreign(self.path, foreign)
+        return foreign
 
     def __enter__(self) -> CheckpointWriter:
         self._open()
@@ -154,9 +174,11 @@ class CheckpointWriter:
         self._state = "open"
         try:
             self._created = atomic.make_parents(self.path.parent)
+            _warn_stale(self.path, atomic.remove_stale(self.path))
             self._temp = atomic.temp_sibling(self.path)
             if self._folder:
                 self._temp.mkdir()
+                self._lock = atomic.lock(self._temp)
                 paths = [self._temp / name for name in shard_names(len(self._groups))]
             else:
                 paths = [self._temp]
@@ -164,6 +186,8 @@ class CheckpointWriter:
                 shard = _Shard(shard_path, infos, self._metadata)
                 self._shards.append(shard)
                 self._shard_of.update(dict.fromkeys((i.name for i in infos), shard))
+            if not self._folder:
+                self._lock = atomic.lock(self._temp)
         except BaseException as exc:
             self.abort()
             if isinstance(exc, OSError) and not isinstance(exc, OutputError):
@@ -207,8 +231,9 @@ class CheckpointWriter:
                 )
             for shard in self._shards:
                 shard.finish(self._metadata)
-            self._check_target()  # the target may have changed while we wrote
-            self.files = self._publish()
+            foreign = self._check_target()  # the target may have changed while we wrote
+            self.files = self._publish(foreign is not None)
+            self._release()
         except BaseException as exc:
             self.abort()
             if isinstance(exc, OSError) and not isinstance(exc, OutputError):
@@ -217,9 +242,13 @@ class CheckpointWriter:
         self._state = "committed"
         return self.files
 
-    def _publish(self) -> list[Path]:
+    def _publish(self, foreign: bool) -> list[Path]:
         if self._temp is None:  # pragma: no cover - _open always sets it
             raise OutputError(f"the writer for {self.path} was never opened")
+        if foreign:  # --overwrite of something we did not write: keep it, under another name
+            self.replaced = atomic.move_aside(self.path)
+            warnings.warn(f"{self.path} was not written by mergekit_dpt; --overwrite moved it to {self.replaced}",
+                          stacklevel=4)
         if not self._folder:
             atomic.publish_file(self._temp, self.path)
             return [self.path]
@@ -238,16 +267,38 @@ class CheckpointWriter:
         """Close and remove every temp file; nothing appears at the target. Safe to call twice."""
         for shard in self._shards:
             shard.close()
+        self._release()
         if self._temp is not None:
             atomic.discard(self._temp)
         atomic.remove_empty_dirs(self._created)
         self._created = []
         self._state = "aborted"
 
+    def _release(self) -> None:
+        if self._lock >= 0:
+            os.close(self._lock)
+            self._lock = -1
+
     def _require_open(self) -> None:
         if self._state != "open":
             hint = "use `with CheckpointWriter(...) as writer:`" if self._state == "new" else "create a new one"
             raise OutputError(f"the writer for {self.path} is {self._state}; {hint}")
+
+
+def _check_suffix(path: Path) -> None:
+    """A name ending like a weight file we do not write (``out.pt``) is a mistake, not a folder name."""
+    name = path.name.lower()
+    if name.endswith(WEIGHT_SUFFIXES) and not name.endswith(".safetensors"):
+        raise OutputError(
+            f"cannot write {path}: mergekit_dpt writes safetensors only; give a path ending in .safetensors "
+            f"for one file, or a folder name without a weight-file suffix"
+        )
+
+
+def _warn_stale(target: Path, removed: Sequence[Path]) -> None:
+    if removed:
+        warnings.warn(f"removed {len(removed)} temporary file(s) that an interrupted run left beside {target}: "
+                      f"{format_names([p.name for p in removed])}", stacklevel=4)
 
 
 def _write_error(path: Path, exc: OSError, where: str = "") -> OutputError:
@@ -337,6 +388,7 @@ def save_file(
     max_shard_size: int | str | None = None,
     protect: Iterable[str | os.PathLike[str]] = (),
     copy_files: Iterable[str | os.PathLike[str]] = (),
+    overwrite: bool = False,
 ) -> list[Path]:
     """Write an in-memory ``{name: tensor}`` dict as safetensors (see :class:`CheckpointWriter`).
 
@@ -352,7 +404,8 @@ def save_file(
             raise ParameterError(f"{name!r} is a {type(tensor).__name__}, not a torch.Tensor; use torch.as_tensor")
         specs.append(TensorInfo.of(name, tensor))
     writer = CheckpointWriter(
-        path, specs, metadata, max_shard_size=max_shard_size, protect=protect, copy_files=copy_files
+        path, specs, metadata, max_shard_size=max_shard_size, protect=protect, copy_files=copy_files,
+        overwrite=overwrite,
     )
     with writer:
         for name in sorted(tensors):

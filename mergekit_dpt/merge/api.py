@@ -20,6 +20,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import warnings
 from collections.abc import Iterator, Mapping, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
@@ -76,6 +77,7 @@ def build_plan(
     include: str | None = None,
     exclude: str | None = None,
     params: Mapping[str, Any] | None = None,
+    allow_nonfinite: bool = False,
 ) -> MergePlan:
     """Validate everything (method, parameters, weights, options), then open the inputs."""
     spec = get_method(method)
@@ -96,9 +98,41 @@ def build_plan(
     _check_regex(exclude, "--exclude")
     opened = open_inputs(inputs, base=base, needs_base=spec.needs_base, names=names, masks=masks,
                          task_vectors=task_vectors, allow_missing=allow_missing, include=include,
-                         exclude=exclude, method=spec.name,
+                         exclude=exclude, method=spec.name, allow_nonfinite=allow_nonfinite,
                          material_masks=spec.material_masks is not None and spec.material_masks(parsed))
+    _warn_inputs(opened)
     return MergePlan(spec, parsed, weight_tuple, seed, opened, dtype)
+
+
+def _warn_inputs(inputs: InputSet) -> None:
+    """Say what --allow-missing did, every tensor named, and flag an input given twice."""
+    missing = sorted(k for k, reason in inputs.copied.items() if reason == "missing")
+    if missing:
+        warnings.warn(f"--allow-missing copied {len(missing)} tensor(s) that not every input holds from the base "
+                      f"{inputs.base_label}: {', '.join(missing)}", stacklevel=3)
+    if inputs.left_out:
+        named = "; ".join(f"{k!r} (in {', '.join(v)})" for k, v in inputs.left_out.items())
+        warnings.warn(f"--allow-missing left out {len(inputs.left_out)} tensor(s) that the base "
+                      f"{inputs.base_label} lacks: {named}", stacklevel=3)
+    seen: dict[str, str] = {}
+    for t in inputs.tasks:
+        ident = _identity(t)
+        if ident is not None and ident in seen:
+            warnings.warn(f"{t.label} is given twice (also as {seen[ident]}); it counts twice in the merge",
+                          stacklevel=3)
+        elif ident is not None:
+            seen[ident] = t.label
+
+
+def _identity(task: Any) -> str | None:
+    """Same file (or same folder), whatever the spelling of its path; None for in-memory inputs."""
+    files = task.files()
+    if not files:
+        return None
+    try:
+        return ",".join(sorted(f"{os.stat(f).st_dev}:{os.stat(f).st_ino}" for f in files))
+    except OSError:
+        return None
 
 
 def _file_size(paths: Sequence[Path]) -> int:
@@ -129,6 +163,7 @@ def merge_record(plan: MergePlan) -> dict[str, Any]:
         "method": plan.spec.name, "parameters": params_to_json(plan.params), "weights": list(plan.weights),
         "seed": plan.seed, "dtype": plan.dtype, "base": _describe(inputs.base, inputs.base_label),
         "inputs": tasks, "copied_from_base": copied, "nonfloat_differs": inputs.nonfloat_differs,
+        "left_out": inputs.left_out, "allow_nonfinite": inputs.allow_nonfinite,
     }
     epoch = os.environ.get("SOURCE_DATE_EPOCH")
     if epoch and epoch.isdigit():  # reproducible builds: a fixed creation time gives bit-identical files
@@ -153,6 +188,7 @@ class MergeResult(Mapping[str, torch.Tensor]):
         """The whole-model statistics (computed on first use, in streaming passes)."""
         if self._stats is None:
             self._stats = compute_statistics(self.plan, progress)
+            _warn_empty_selections(self._stats, [t.name for t in self.inputs.tasks])
         return self._stats
 
     def __getitem__(self, key: str) -> torch.Tensor:
@@ -179,8 +215,12 @@ class MergeResult(Mapping[str, torch.Tensor]):
         return provenance("merge", **merge_record(self.plan))
 
     def save(self, path: PathLike, *, max_shard_size: int | str | None = None,
-             progress: Progress | None = None) -> MergeSummary:
-        """Write the merge as safetensors (a file, or an HF folder for a path without .safetensors)."""
+             progress: Progress | None = None, overwrite: bool = False) -> MergeSummary:
+        """Write the merge as safetensors (a file, or an HF folder for a path without .safetensors).
+
+        An existing ``path`` is replaced only if this toolkit wrote it; ``overwrite`` replaces anything
+        else too, moving it aside to ``<name>.replaced-<time>`` (never deleting it).
+        """
         start = timer()
         target = Path(os.fspath(path))
         folder = not target.name.endswith(".safetensors")
@@ -189,7 +229,8 @@ class MergeResult(Mapping[str, torch.Tensor]):
         shard = max_shard_size if max_shard_size is not None else ("5GB" if folder else None)
         record = merge_record(self.plan)
         writer = CheckpointWriter(target, self.plan.output_specs(), provenance("merge", **record),
-                                  max_shard_size=shard, protect=self.inputs.files(), copy_files=copy)
+                                  max_shard_size=shard, protect=self.inputs.files(), copy_files=copy,
+                                  overwrite=overwrite)
         stats = self.statistics(progress)
         merger = TensorMerger(self.plan, stats)
         with writer, ThreadPoolExecutor(1, thread_name_prefix="dptmerge-write") as pool:
@@ -203,20 +244,47 @@ class MergeResult(Mapping[str, torch.Tensor]):
                     pending = None
             if pending is not None:
                 pending.result()
-            if stats.summary():
+            extra = {"statistics": stats.summary()} if stats.summary() else {}
+            if merger.nonfinite:
+                extra["nonfinite"] = merger.nonfinite
+                _warn_nonfinite(merger.nonfinite)
+            if extra:
                 meta = json.loads(provenance("merge", **record)[METADATA_KEY])
-                writer.update_metadata({METADATA_KEY: json.dumps({**meta, "statistics": stats.summary()},
-                                                                 sort_keys=True, default=str)})
-        return self._summary(writer.files, timer() - start, stats)
+                writer.update_metadata({METADATA_KEY: json.dumps({**meta, **extra}, sort_keys=True, default=str)})
+        return self._summary(writer.files, timer() - start, stats, merger.nonfinite)
 
-    def _summary(self, files: Sequence[Path], seconds: float, stats: Statistics) -> MergeSummary:
+    def _summary(self, files: Sequence[Path], seconds: float, stats: Statistics,
+                 nonfinite: dict[str, dict[str, Any]]) -> MergeSummary:
         inputs = self.inputs
         return MergeSummary(
             method=self.plan.spec.name, parameters=params_to_json(self.plan.params),
             output=[str(f) for f in files], tensors_merged=len(inputs.keys), tensors_copied=len(inputs.copied),
             num_params=sum(inputs.numel(k) for k in inputs.keys), seconds=round(seconds, 3),
             statistics=stats.summary(), skipped=sorted(k for k, r in inputs.copied.items() if r == "missing"),
+            left_out=inputs.left_out, nonfinite=nonfinite,
         )
+
+
+def _warn_empty_selections(stats: Statistics, names: Sequence[str]) -> None:
+    """A task whose top-K keeps no coordinate at all drops out of the merge: say so."""
+    for label, per_task in stats.selections.items():
+        for name, sel in zip(names, per_task):
+            if sel.kept == 0 and sel.n > 0:
+                why = (f"K is so small that k = 0 of {sel.n:,}; raise --k" if sel.k == 0 else
+                       f"k = {sel.k:,} of {sel.n:,}, but none of its coordinates is eligible (nonzero, in its mask)")
+                warnings.warn(f"the {label} top-K keeps no coordinate of task {name!r}, so its task vector drops out "
+                              f"of the merge: {why}", stacklevel=4)
+
+
+def _warn_nonfinite(found: Mapping[str, Mapping[str, Any]]) -> None:
+    """One line per cause, every tensor named with its count."""
+    by_cause: dict[str, list[str]] = {}
+    for key, v in found.items():
+        by_cause.setdefault(v["cause"], []).append(f"{key!r} {v['nonfinite']:,} of {v['of']:,}")
+    for cause, named in by_cause.items():
+        total = sum(v["nonfinite"] for v in found.values() if v["cause"] == cause)
+        warnings.warn(f"--allow-nonfinite: wrote {total:,} NaN/Inf values in {len(named)} tensor(s), {cause}: "
+                      f"{', '.join(named)}", stacklevel=3)
 
 
 def merge(
@@ -233,17 +301,20 @@ def merge(
     allow_missing: bool = False,
     include: str | None = None,
     exclude: str | None = None,
+    allow_nonfinite: bool = False,
     **params: Any,
 ) -> MergeResult:
     """Merge ``inputs`` onto ``base`` with ``method``; returns a lazy :class:`MergeResult`.
 
     ``masks`` maps a task (its name, input path or 1-based index) to a DPT mask file or dict.
     ``dtype`` is the output dtype: ``same`` (each tensor's base dtype), ``float32``, ``bfloat16``,
-    ``float16``. Parameters not known to the method raise :class:`ParameterError`.
+    ``float16``. Parameters not known to the method raise :class:`ParameterError`. NaN/Inf in an
+    input, or a merged or cast tensor that overflows, raise :class:`NonFiniteError` unless
+    ``allow_nonfinite`` (then they are written, with a warning and a record in the metadata).
     """
     plan = build_plan(method, base, inputs, names=names, weights=weights, masks=masks, seed=seed, dtype=dtype,
                       task_vectors=task_vectors, allow_missing=allow_missing, include=include, exclude=exclude,
-                      params=params)
+                      params=params, allow_nonfinite=allow_nonfinite)
     return MergeResult(plan)
 
 
@@ -255,7 +326,9 @@ def write_merge(
     *,
     max_shard_size: int | str | None = None,
     progress: Progress | None = None,
+    overwrite: bool = False,
     **options: Any,
 ) -> MergeSummary:
     """:func:`merge` then :meth:`MergeResult.save` to ``output`` (same options and parameters)."""
-    return merge(method, base, inputs, **options).save(output, max_shard_size=max_shard_size, progress=progress)
+    return merge(method, base, inputs, **options).save(output, max_shard_size=max_shard_size, progress=progress,
+                                                       overwrite=overwrite)

@@ -20,7 +20,7 @@ from typing import Any
 
 import torch
 
-from mergekit_dpt.errors import ParameterError
+from mergekit_dpt.errors import ParameterError, split_items
 from mergekit_dpt.merge.api import merge
 from mergekit_dpt.merge.reading import BaseLike, InputLike
 from mergekit_dpt.merge.registry import MethodSpec, get_method
@@ -45,7 +45,7 @@ def parse_candidates(text: str | Sequence[float] | None) -> tuple[float, ...]:
     if text is None:
         return DEFAULT_CANDIDATES
     try:
-        values = [float(v) for v in (text.split(",") if isinstance(text, str) else text) if str(v).strip()]
+        values = [float(v) for v in (split_items(text, "--k-candidates") if isinstance(text, str) else text)]
     except ValueError:
         raise ParameterError(f"--k-candidates expects comma-separated percentages, got {text!r}") from None
     if not values:

@@ -26,10 +26,10 @@ from typing import Any
 
 import torch
 
-from mergekit_dpt.errors import ParameterError
+from mergekit_dpt.errors import NonFiniteError, ParameterError
 from mergekit_dpt.io import TensorInfo
 from mergekit_dpt.merge.context import TaskTensor, TensorContext
-from mergekit_dpt.merge.reading import Fetched, InputSet
+from mergekit_dpt.merge.reading import Fetched, InputSet, all_finite
 from mergekit_dpt.merge.registry import MethodSpec
 from mergekit_dpt.merge.stats import ModelSum, Statistics, TopK, global_selections, tensor_selections
 from mergekit_dpt.taskvector.stores import Buffers
@@ -130,6 +130,7 @@ class TensorMerger:
         self._inline = [r for r in plan.requests() if isinstance(r, TopK) and r.scope == "tensor"]
         self._cache: dict[str, dict[str, Any]] = stats.tensor_selections  # per-tensor selections (small)
         self._scratch = Buffers()
+        self.nonfinite: dict[str, dict[str, Any]] = {}  # --allow-nonfinite: tensor -> counts and cause
 
     def bytes_of(self, key: str) -> int:
         inputs = self.plan.inputs
@@ -173,6 +174,7 @@ class TensorMerger:
         if flat.data_ptr() != out.data_ptr() or flat.dtype != out.dtype:
             out.copy_(flat)
         out.add_(ctx.base)
+        self._check_finite(key, out, [ctx.base, *ctx.deltas], None)
         return self._cast(key, out, slot)
 
     def copy(self, key: str, slot: str = "0") -> torch.Tensor:
@@ -185,7 +187,31 @@ class TensorMerger:
             return flat
         cast = self.plan.inputs.buffer(f"cast{slot}", key, dtype)
         cast.copy_(flat)
+        if dtype.is_floating_point:
+            self._check_finite(key, cast, [flat], flat.dtype)
         return cast
+
+    def _check_finite(self, key: str, values: torch.Tensor, sources: list[torch.Tensor],
+                      cast_from: torch.dtype | None) -> None:
+        """A merged or cast tensor that became NaN/Inf: an error (or, with --allow-nonfinite, a record).
+
+        ``sources`` are what ``values`` came from (base and deltas for a merge, the uncast values for a
+        cast): non-finite values already there are the inputs', not an overflow.
+        """
+        if all_finite(values):
+            return
+        bad = int((~torch.isfinite(values)).sum())
+        inherited = sum(int((~torch.isfinite(s)).sum()) for s in sources if not all_finite(s))
+        if self.plan.inputs.allow_nonfinite:
+            entry = self.nonfinite.setdefault(key, {"nonfinite": 0, "of": values.numel(), "cause": ""})
+            entry["nonfinite"] = max(entry["nonfinite"], bad)
+            entry["cause"] = _cause(self.plan, values, cast_from, inherited)
+            return
+        raise NonFiniteError(
+            f"tensor {key!r} would be written with {bad:,} of {values.numel():,} values NaN or Inf: "
+            f"{_cause(self.plan, values, cast_from, inherited)}. Nothing was written; "
+            + _advice(cast_from, inherited)
+        )
 
     def tensors(self, progress: Progress | None = None,
                 overlap: bool = False) -> Iterator[tuple[str, torch.Tensor, bool]]:
@@ -225,6 +251,24 @@ class TensorMerger:
                 reader.shutdown(wait=True)
 
 
+def _cause(plan: MergePlan, values: torch.Tensor, cast_from: torch.dtype | None, inherited: int) -> str:
+    if inherited:
+        where = "the inputs" if cast_from is None else "the values before the cast"
+        return f"{where} already held {inherited:,} NaN/Inf values"
+    if cast_from is not None:
+        return (f"overflow in the cast from {str(cast_from).replace('torch.', '')} to "
+                f"{str(values.dtype).replace('torch.', '')} (largest finite value {torch.finfo(values.dtype).max:.4g})")
+    return f"overflow in the arithmetic of {plan.spec.name!r} (the inputs are finite)"
+
+
+def _advice(cast_from: torch.dtype | None, inherited: int) -> str:
+    if inherited:
+        return "fix the input, or pass --allow-nonfinite to write it anyway"
+    if cast_from is not None:
+        return "choose a wider --dtype (float32 or bfloat16), or pass --allow-nonfinite to write it anyway"
+    return "lower --lambda or --weights, or pass --allow-nonfinite to write it anyway"
+
+
 def _shape_of(value: object) -> str:
     return f"of shape {list(value.shape)}" if isinstance(value, torch.Tensor) else ""
 
@@ -242,6 +286,8 @@ class MergeSummary:
     seconds: float
     statistics: dict[str, Any]
     skipped: list[str]
+    left_out: dict[str, list[str]]
+    nonfinite: dict[str, dict[str, Any]]
 
     def to_json(self) -> dict[str, Any]:
         return dict(self.__dict__)

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 from fractions import Fraction
 from typing import Any, TypeVar
 
-from mergekit_dpt.errors import ParameterError, format_names
+from mergekit_dpt.errors import ParameterError, format_names, split_items
 
 PerTask = float | tuple[float, ...]
 """A float given once for every task, or one value per task (expanded to a tuple by parse_params)."""
@@ -154,7 +154,7 @@ def parse_params(cls: type[P], raw: Mapping[str, Any], num_tasks: int, method: s
 
 def _coerce(info: ParamInfo, value: Any, num_tasks: int, where: str) -> Any:
     if info.per_task:
-        items = _split(value)
+        items = _split(value, info.name)
         if len(items) not in (1, num_tasks):
             raise ParameterError(
                 f"{where}: parameter {info.name!r} takes one value or one per task ({num_tasks}), got {len(items)}"
@@ -164,9 +164,9 @@ def _coerce(info: ParamInfo, value: Any, num_tasks: int, where: str) -> Any:
     return _scalar(info, value, where)
 
 
-def _split(value: Any) -> list[Any]:
+def _split(value: Any, name: str) -> list[Any]:
     if isinstance(value, str):
-        return [v.strip() for v in value.split(",")]
+        return split_items(value, f"parameter {name!r}")
     if isinstance(value, (list, tuple)):
         return list(value)
     return [value]

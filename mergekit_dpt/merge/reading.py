@@ -73,6 +73,8 @@ class InputSet:
     aliases: dict[str, str]  # tied alias -> canonical name (merged once)
     nonfloat_differs: list[str] = field(default_factory=list)
     buffers: Buffers = field(default_factory=Buffers)
+    allow_nonfinite: bool = False  # NaN/Inf input values are merged instead of refused
+    left_out: dict[str, list[str]] = field(default_factory=dict)  # --allow-missing: tensor -> inputs holding it
 
     @property
     def num_tasks(self) -> int:
@@ -139,7 +141,7 @@ class InputSet:
                 _read_as(t.reader, key, out, self.buffers, out.dtype)
             if t.kind == "finetuned":
                 out.sub_(base)
-        if not _finite(out):
+        if not self.allow_nonfinite and not all_finite(out):
             _raise_nonfinite(key, out, base, t.label, self.base_label)
         return out
 
@@ -209,7 +211,8 @@ def _read_as(store: Any, key: str, out: torch.Tensor, buffers: Buffers, dtype: t
     return out
 
 
-def _finite(values: torch.Tensor) -> bool:
+def all_finite(values: torch.Tensor) -> bool:
+    """No NaN and no Inf in ``values`` (one sum in the common case)."""
     if values.numel() == 0:
         return True
     total = float(values.sum())
@@ -219,12 +222,13 @@ def _finite(values: torch.Tensor) -> bool:
 
 
 def _raise_nonfinite(key: str, delta: torch.Tensor, base: torch.Tensor, label: str, base_label: str) -> None:
-    culprit = base_label if not _finite(base) else label
+    culprit = base_label if not all_finite(base) else label
     nan = int(torch.isnan(delta).sum())
     inf = int(torch.isinf(delta).sum())
     raise NonFiniteError(
         f"tensor {key!r} of {culprit} holds NaN or Inf values ({nan} NaN, {inf} Inf in the task vector of "
-        f"{label}); merging would spread them - fix or re-export the checkpoint"
+        f"{label}); merging would spread them - fix or re-export the checkpoint, or pass --allow-nonfinite "
+        f"to merge them anyway"
     )
 
 
@@ -241,6 +245,7 @@ def open_inputs(
     exclude: str | None = None,
     method: str = "",
     material_masks: bool = False,
+    allow_nonfinite: bool = False,
 ) -> InputSet:
     """Open and check every input (see the module docstring).
 
@@ -269,7 +274,9 @@ def open_inputs(
     _attach_masks(tasks, masks or {}, labels)
     if material_masks:
         _attach_material_masks(tasks)
-    return _plan_keys(base_reader, base_label, tasks, loaded, allow_missing, include, exclude)
+    opened = _plan_keys(base_reader, base_label, tasks, loaded, allow_missing, include, exclude)
+    opened.allow_nonfinite = allow_nonfinite
+    return opened
 
 
 def _open_store(item: Any) -> Any:
@@ -351,10 +358,25 @@ def _plan_keys(
         raise KeyMismatchError("no floating tensor is left to merge (check --include/--exclude and the inputs)")
     copied = _copied_reasons(base, aliases, keys, missing)
     inputs = InputSet(base, base_label, tasks, keys, copied, aliases)
+    inputs.left_out = _left_out(base, tasks, loaded, extra)
     _check_shapes(inputs)
     _check_masks(inputs)
     inputs.nonfloat_differs = _nonfloat_disagreements(inputs)
     return inputs
+
+
+def _left_out(base: Any, tasks: Sequence[TaskInput], loaded: Any, extra: Sequence[str]) -> dict[str, list[str]]:
+    """--allow-missing: tensors some input holds that are not written (the base lacks them), with the
+    inputs that hold them."""
+    if loaded is None:
+        return {}
+    in_base = set(base.keys())
+    holders: dict[str, list[str]] = {}
+    for v in loaded.vectors:
+        held = set(v.vector.info.get("not_in_base", [])) | set(extra) | set(v.vector.keys())
+        for key in sorted(held - in_base):
+            holders.setdefault(key, []).append(v.label)
+    return dict(sorted(holders.items()))
 
 
 def _copied_reasons(

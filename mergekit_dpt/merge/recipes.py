@@ -38,9 +38,10 @@ from typing import Any
 from mergekit_dpt.errors import ParameterError, format_names
 
 TOML_KEYS = ("method", "base", "output", "dtype", "seed", "max_shard_size", "include", "exclude",
-             "allow_missing", "task_vectors", "parameters", "inputs")
+             "allow_missing", "allow_nonfinite", "task_vectors", "parameters", "inputs")
 TOML_INPUT_KEYS = ("path", "name", "weight", "mask")
-OPTION_KEYS = ("output", "dtype", "seed", "max_shard_size", "include", "exclude", "allow_missing", "task_vectors")
+OPTION_KEYS = ("output", "dtype", "seed", "max_shard_size", "include", "exclude", "allow_missing", "allow_nonfinite",
+               "task_vectors")
 MERGEKIT_KEYS = ("merge_method", "base_model", "models", "parameters", "dtype", "out_dtype")
 MERGEKIT_DTYPES = ("float32", "bfloat16", "float16", "float64")
 # mergekit method -> the parameters it accepts (top level or per model)

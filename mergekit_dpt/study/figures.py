@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from mergekit_dpt.errors import MergekitDPTError
+from mergekit_dpt.io.owned_files import write_figure
 
 COLORS = {"plan": "#1f77b4", "pred": "#ff7f0e", "conflict": "#d62728", "inactive": "#d9d9d9"}
 _LAYER = re.compile(r"^(local|global)_former\.layers\.(\d+)$")
@@ -51,7 +52,7 @@ def overlap_figure(overlap: Mapping[str, Mapping[str, Any]], path: Path) -> None
     ax.legend(fontsize=8)
     ax.set_title("Skill conflict between the plan and pred task vectors", fontsize=9)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    write_figure(fig, path)
     plt.close(fig)
 
 
@@ -72,7 +73,7 @@ def groups_figure(overlap: Mapping[str, Mapping[str, Any]], ks: Sequence[float],
     handles, labels = axes[0][0].get_legend_handles_labels()
     fig.legend(handles, labels, fontsize=8, loc="lower center", ncol=len(labels), frameon=False)
     fig.tight_layout(rect=(0, 0.05, 1, 1))
-    fig.savefig(path, dpi=120)
+    write_figure(fig, path)
     plt.close(fig)
 
 
@@ -111,7 +112,7 @@ def mask_evolution_figure(log: Sequence[Mapping[str, Any]], path: Path) -> None:
     axes[0][0].set_ylabel("coordinates owned")
     axes[0][-1].legend(fontsize=7, ncol=2)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    write_figure(fig, path)
     plt.close(fig)
 
 
@@ -135,7 +136,7 @@ def curves_figure(panels: Mapping[str, Mapping[str, Sequence[tuple[float, float]
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    write_figure(fig, path)
     plt.close(fig)
 
 

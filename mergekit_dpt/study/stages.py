@@ -28,6 +28,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from mergekit_dpt.io.owned_files import write_owned
 from mergekit_dpt.motion.checkpoint import load_model
 from mergekit_dpt.motion.data.samples import MotionLoader, MotionSamples
 from mergekit_dpt.motion.data.spec import DataSpec, load_splits, parse_data_spec
@@ -111,7 +112,7 @@ def _cached(path: Path, key: str) -> bool:
 
 
 def _mark(path: Path, key: str) -> None:
-    path.with_name(path.name + ".key").write_text(key + "\n")
+    write_owned(path.with_name(path.name + ".key"), key + "\n")
 
 
 def _bar(handle: StageHandle) -> Any:
@@ -187,7 +188,7 @@ def run_dpt(ws: Workspace, base: Path, folder: Path, **changes: Any) -> DPTSumma
             forced_overlap=cfg.forced_overlap, lam=cfg.lambda_col, seed=cfg.seed, device=ws.device,
             cache_dir=ws.cache_dir, progress=ws.reporter.enabled,
         )
-        (folder / "summary.json").write_text(json.dumps(summary.to_dict(), indent=2, sort_keys=True) + "\n")
+        write_owned(folder / "summary.json", json.dumps(summary.to_dict(), indent=2, sort_keys=True) + "\n")
         _mark(run_json, key)
         shares = ", ".join(f"{t} {s:.2f}" for t, s in summary.shares.items())
         stage.summary = f"shares {shares}; {summary.steps} steps"

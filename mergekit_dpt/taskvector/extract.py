@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import json
 import os
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -10,8 +12,8 @@ from pathlib import Path
 import torch
 
 from mergekit_dpt.analysis.groups import GROUPS_METADATA_KEY
-from mergekit_dpt.errors import ParameterError
-from mergekit_dpt.provenance import provenance
+from mergekit_dpt.errors import NonFiniteError, ParameterError
+from mergekit_dpt.provenance import METADATA_KEY, provenance
 from mergekit_dpt.taskvector.loading import TASK_VECTOR_KIND, base_identity, filter_keys, load_inputs
 from mergekit_dpt.taskvector.source import check_finite
 from mergekit_dpt.taskvector.stores import Buffers
@@ -23,6 +25,31 @@ OUTPUT_DTYPES: dict[str, torch.dtype | None] = {
     "float16": torch.float16,
     "same": None,
 }
+
+
+def _check_cast(key: str, tau: torch.Tensor, stored: torch.Tensor, output: str, allow: bool,
+                overflowed: dict[str, int]) -> None:
+    """A cast to the output dtype must not turn finite values into Inf (an error unless ``allow``)."""
+    if stored.dtype == tau.dtype or not stored.is_floating_point() or bool(torch.isfinite(stored).all()):
+        return
+    bad = int((torch.isfinite(tau) & ~torch.isfinite(stored)).sum())
+    if bad == 0:
+        return
+    if allow:
+        overflowed[key] = bad
+        return
+    raise NonFiniteError(
+        f"tensor {key!r} would be written to {output} with {bad:,} of {tau.numel():,} values Inf: overflow in the "
+        f"cast to {str(stored.dtype).replace('torch.', '')} (largest finite value "
+        f"{torch.finfo(stored.dtype).max:.4g}). Nothing was written; choose a wider --dtype (float32 or bfloat16), "
+        f"or pass --allow-nonfinite to write it anyway"
+    )
+
+
+def _warn_overflow(overflowed: dict[str, int]) -> None:
+    named = ", ".join(f"{k!r}: {n:,}" for k, n in overflowed.items())
+    warnings.warn(f"--allow-nonfinite: the cast to the output dtype overflowed to Inf in {len(overflowed)} "
+                  f"tensor(s): {named}", stacklevel=3)
 
 
 @dataclass(frozen=True)
@@ -53,6 +80,7 @@ def extract(
     allow_missing: bool = False,
     allow_nonfinite: bool = False,
     progress: Callable[[int, int], None] | None = None,
+    overwrite: bool = False,
 ) -> ExtractSummary:
     """Write ``finetuned - base`` (floating tensors only) to ``output`` with task-vector metadata.
 
@@ -84,7 +112,8 @@ def extract(
     specs = [TensorInfo(k, vector.shape(k), out_dtype or base_reader.dtype(k)) for k in keys]
     buffers = Buffers()
     max_abs, sq = 0.0, 0.0
-    with CheckpointWriter(output, specs, meta, protect=[base, finetuned]) as writer:
+    overflowed: dict[str, int] = {}
+    with CheckpointWriter(output, specs, meta, protect=[base, finetuned], overwrite=overwrite) as writer:
         for i, key in enumerate(keys):
             tau = vector.read_into(key, buffers)
             if not allow_nonfinite:
@@ -92,7 +121,16 @@ def extract(
             if tau.numel():
                 max_abs = max(max_abs, float(tau.abs().max()))
                 sq += float(torch.dot(tau.reshape(-1), tau.reshape(-1)))
-            writer.write(key, tau.to(out_dtype or base_reader.dtype(key)))
+            stored = tau.to(out_dtype or base_reader.dtype(key))
+            _check_cast(key, tau, stored, str(output), allow_nonfinite, overflowed)
+            writer.write(key, stored)
             if progress is not None:
                 progress(i + 1, len(keys))
+        if overflowed:
+            _warn_overflow(overflowed)
+            record = {**json.loads(meta[METADATA_KEY]), "nonfinite": overflowed}
+            writer.update_metadata({METADATA_KEY: json.dumps(record, sort_keys=True, default=str)})
+    if loaded.skipped:
+        warnings.warn(f"--allow-missing left out {len(loaded.skipped)} tensor(s) that not both checkpoints hold: "
+                      f"{', '.join(loaded.skipped)}", stacklevel=2)
     return ExtractSummary(list(writer.files), len(keys), sum(s.numel for s in specs), loaded.skipped, max_abs, sq**0.5)

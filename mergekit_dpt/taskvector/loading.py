@@ -210,7 +210,8 @@ def _common_keys(loaded: Sequence[LoadedVector], allow_missing: bool) -> tuple[l
         raise KeyMismatchError("the inputs share no floating tensor; nothing to compare")
     skipped = sorted(union - common)
     for v in loaded:
-        skipped.extend(n for n in v.vector.info.get("missing_from_finetuned", []) if n not in skipped)
+        for problem in ("missing_from_finetuned", "not_in_base"):
+            skipped.extend(n for n in v.vector.info.get(problem, []) if n not in skipped)
     return sorted(common), sorted(set(skipped))
 
 

@@ -244,12 +244,14 @@ class TaskVector:
         return AppliedModel(store, self, scale)
 
     def save(self, path: str | os.PathLike[str], metadata: Mapping[str, str] | None = None,
-             dtype: torch.dtype = torch.float32, protect: Sequence[str | os.PathLike[str]] = ()) -> None:
-        """Write tau to a safetensors file, streamed tensor by tensor, atomically."""
+             dtype: torch.dtype = torch.float32, protect: Sequence[str | os.PathLike[str]] = (),
+             overwrite: bool = False) -> None:
+        """Write tau to a safetensors file, streamed tensor by tensor, atomically (an existing file is
+        replaced only if this toolkit wrote it, unless ``overwrite``)."""
         from mergekit_dpt.io import CheckpointWriter, TensorInfo
 
         specs = [TensorInfo(k, self._shapes[k], dtype) for k in self._keys]
-        with CheckpointWriter(path, specs, metadata, protect=protect) as writer:
+        with CheckpointWriter(path, specs, metadata, protect=protect, overwrite=overwrite) as writer:
             for key in self._keys:
                 writer.write(key, self[key].to(dtype))
 

@@ -49,9 +49,11 @@ def test_save_writes_materials_masks_record_and_log(tmp_path: Path) -> None:
     trainer, result = _run(tmp_path)
     paths = result.save(tmp_path / "out")  # type: ignore[attr-defined]
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == [
+        ".mergekit_dpt-files.json",  # the ledger of the non-checkpoint files we wrote (io.owned_files)
         "a.mask.safetensors", "a.safetensors", "b.mask.safetensors", "b.safetensors", "base.safetensors",
         "log.jsonl", "run.json",
     ]
+    result.save(tmp_path / "out")  # type: ignore[attr-defined]  # our own files: replaced without a flag
     with open_checkpoint(paths["a"]) as ckpt:
         record = read_provenance(ckpt.metadata())
         assert record is not None and record["kind"] == "material" and record["task"] == "a"

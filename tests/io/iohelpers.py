@@ -26,3 +26,10 @@ def assert_same(a: torch.Tensor, b: torch.Tensor) -> None:
 def leftovers(folder: Path) -> list[str]:
     """Hidden temp entries a writer may have left in ``folder``."""
     return sorted(p.name for p in folder.iterdir() if p.name.endswith(".tmp"))
+
+
+def user_metadata(meta: dict[str, str]) -> dict[str, str]:
+    """A file's metadata without the writer's ownership stamp."""
+    from mergekit_dpt.io.ownership import STAMP_KEY
+
+    return {k: v for k, v in meta.items() if k != STAMP_KEY}

@@ -15,7 +15,7 @@ import torch
 
 from mergekit_dpt.errors import CheckpointError, KeyMismatchError, ParameterError
 from mergekit_dpt.io import SAFETENSORS_DTYPES, TensorInfo, open_checkpoint, save_file
-from tests.io.iohelpers import assert_same
+from tests.io.iohelpers import assert_same, user_metadata
 
 
 def test_round_trip_every_dtype_and_shape(tmp_path: Path, tensors: dict[str, torch.Tensor]) -> None:
@@ -26,7 +26,7 @@ def test_round_trip_every_dtype_and_shape(tmp_path: Path, tensors: dict[str, tor
         assert ckpt.keys() == sorted(tensors)
         assert len(ckpt) == len(tensors) and "scalar" in ckpt and "nope" not in ckpt
         assert list(ckpt) == ckpt.keys()
-        assert ckpt.metadata() == {"note": "hi"}
+        assert user_metadata(ckpt.metadata()) == {"note": "hi"}
         assert ckpt.files == [path]
         assert ckpt.aliases == {}
         for name, expected in tensors.items():
@@ -50,7 +50,7 @@ def test_output_reads_with_the_safetensors_library(tmp_path: Path, tensors: dict
     for name, expected in tensors.items():
         assert_same(loaded[name], expected)
     with safetensors.safe_open(path, framework="pt") as f:
-        assert f.metadata() == {"k": "v"}
+        assert user_metadata(f.metadata()) == {"k": "v"}
         assert_same(f.get_tensor("t.bf16"), tensors["t.bf16"])
 
 
@@ -58,7 +58,7 @@ def test_reads_files_of_the_safetensors_library(tmp_path: Path, tensors: dict[st
     path = tmp_path / "lib.safetensors"
     safetensors.torch.save_file(tensors, path, metadata={"format": "pt"})
     with open_checkpoint(path) as ckpt:
-        assert ckpt.metadata() == {"format": "pt"}
+        assert user_metadata(ckpt.metadata()) == {"format": "pt"}
         for name, expected in tensors.items():
             assert_same(ckpt.get_tensor(name), expected)
 
@@ -72,6 +72,7 @@ def test_header_is_aligned_and_tensors_start_at_multiples_of_their_size(
     (length,) = struct.unpack("<Q", raw[:8])
     assert (8 + length) % 8 == 0
     header = json.loads(raw[8 : 8 + length])
+    header.pop("__metadata__", None)
     for name, entry in header.items():
         begin = entry["data_offsets"][0]
         assert begin % tensors[name].element_size() == 0, name

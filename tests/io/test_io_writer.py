@@ -13,7 +13,7 @@ import torch
 from mergekit_dpt.errors import OutputError, ParameterError
 from mergekit_dpt.io import CheckpointWriter, TensorInfo, open_checkpoint, save_file
 from mergekit_dpt.io.plan import assign_shards, data_layout, reserve_size, shard_names
-from tests.io.iohelpers import leftovers
+from tests.io.iohelpers import leftovers, user_metadata
 
 
 def infos(sizes: dict[str, int]) -> list[TensorInfo]:
@@ -56,7 +56,7 @@ def test_sharded_round_trip_and_index(tmp_path: Path) -> None:
     }
     for name in names:
         with safetensors.safe_open(out / name, framework="pt") as f:
-            assert f.metadata() == {"k": "v"}
+            assert user_metadata(f.metadata()) == {"k": "v"}
     with open_checkpoint(out) as ckpt:
         assert ckpt.format == "safetensors-sharded"
         for name, tensor in tensors.items():
@@ -98,7 +98,7 @@ def test_late_metadata_update(tmp_path: Path) -> None:
         writer.write("w", torch.ones(2))
         writer.update_metadata({"b": "2", "a": "3"})
     with open_checkpoint(path) as ckpt:
-        assert ckpt.metadata() == {"a": "3", "b": "2"}
+        assert user_metadata(ckpt.metadata()) == {"a": "3", "b": "2"}
     with pytest.raises(OutputError, match="committed"):
         writer.update_metadata({"c": "4"})
 
@@ -114,7 +114,7 @@ def test_metadata_overflowing_the_reserved_header(tmp_path: Path, target: str) -
         writer.write("b", tensors["b"])
     file = path if target.endswith(".safetensors") else path / "model.safetensors"
     with safetensors.safe_open(file, framework="pt") as f:
-        assert f.metadata() == {"huge": huge}
+        assert user_metadata(f.metadata()) == {"huge": huge}
         assert torch.equal(f.get_tensor("a"), tensors["a"])
     with open_checkpoint(path) as ckpt:
         assert torch.equal(ckpt.get_tensor("b"), tensors["b"])
@@ -225,7 +225,8 @@ def test_folder_holding_foreign_files_is_not_replaced(tmp_path: Path) -> None:
     out = tmp_path / "out"
     out.mkdir()
     (out / "notes.txt").write_text("mine")
-    with pytest.raises(OutputError, match=re.escape("not checkpoint files ('notes.txt')")):
+    foreign = "it holds 'notes.txt', which is not part of a mergekit_dpt output"
+    with pytest.raises(OutputError, match=re.escape(foreign)):
         save_file({"a": torch.ones(1)}, out)
     assert (out / "notes.txt").read_text() == "mine" and sorted(p.name for p in out.iterdir()) == ["notes.txt"]
     (tmp_path / "file").write_text("x")
