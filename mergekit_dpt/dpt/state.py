@@ -15,6 +15,7 @@ import json
 import os
 import random
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -25,6 +26,7 @@ from mergekit_dpt.provenance import provenance
 
 TREE_KEY = "__tree__"
 STATE_KIND = "dpt_state"
+RESTART_HINT = "to start afresh, delete it or pass another state path"
 
 
 def encode_tree(obj: Any, tensors: dict[str, torch.Tensor]) -> Any:
@@ -81,18 +83,32 @@ def write_state(path: str | os.PathLike[str], tree: Mapping[str, Any]) -> None:
 
 
 def read_state(path: str | os.PathLike[str]) -> dict[str, Any]:
-    """The tree written by :func:`write_state`; CheckpointError if ``path`` holds none."""
+    """The tree written by :func:`write_state`; CheckpointError naming ``path`` if it holds none."""
     from mergekit_dpt.io import open_checkpoint
 
-    with open_checkpoint(path) as ckpt:
-        if TREE_KEY not in ckpt:
-            raise CheckpointError(f"{path} is not a DPT training state (no {TREE_KEY!r} tensor)")
-        tensors = {name: ckpt.get_tensor(name) for name in ckpt.keys()}
-    raw = bytes(tensors.pop(TREE_KEY).numpy().tobytes())
-    tree = decode_tree(json.loads(raw.decode("utf-8")), tensors)
+    if Path(path).is_dir():
+        raise CheckpointError(f"{path} is a folder, not a DPT state file; pass the state file itself")
+    try:
+        with open_checkpoint(path) as ckpt:
+            ours = TREE_KEY in ckpt
+            tensors = {name: ckpt.get_tensor(name) for name in ckpt.keys()} if ours else {}
+    except CheckpointError as exc:  # not safetensors, truncated, ...
+        raise CheckpointError(f"{exc}; so it is no usable DPT state: {RESTART_HINT}") from None
+    if not ours:
+        raise CheckpointError(f"{path} is not a DPT training state (no {TREE_KEY!r} tensor); {RESTART_HINT}")
+    try:
+        raw = bytes(tensors.pop(TREE_KEY).numpy().tobytes())
+        tree = decode_tree(json.loads(raw.decode("utf-8")), tensors)
+    except (ValueError, KeyError, TypeError, RecursionError) as exc:  # UnicodeDecodeError is a ValueError
+        raise CheckpointError(f"{path}: damaged DPT state ({type(exc).__name__}: {_clip(str(exc))}); "
+                              f"{RESTART_HINT}") from None
     if not isinstance(tree, dict):
-        raise CheckpointError(f"{path}: malformed DPT state")
+        raise CheckpointError(f"{path}: damaged DPT state (its tree is no mapping); {RESTART_HINT}")
     return tree
+
+
+def _clip(text: str, limit: int = 160) -> str:
+    return text if len(text) <= limit else text[:limit] + "..."
 
 
 def capture_rng() -> dict[str, Any]:

@@ -38,7 +38,14 @@ from mergekit_dpt.dpt.log import ProgressHandle, StepLog, progress_bar
 from mergekit_dpt.dpt.masks import MaskSet, reset_optimizer_state
 from mergekit_dpt.dpt.materials import DPTResult
 from mergekit_dpt.dpt.probe import AllocationProbe, probe_allocation
-from mergekit_dpt.dpt.resume import check_resumable, state_tree, theta0_digest
+from mergekit_dpt.dpt.resume import (
+    check_resumable,
+    check_schedule,
+    check_state_options,
+    load_into,
+    state_tree,
+    theta0_digest,
+)
 from mergekit_dpt.dpt.scope import Outside, ScopeSpec, describe_scope, plan_params
 from mergekit_dpt.dpt.state import capture_rng, read_state, restore_rng, write_state
 from mergekit_dpt.dpt.topk import Allocation, TopKAllocator
@@ -116,6 +123,7 @@ class DPTTrainer:
         self.steps_per_epoch = 0
         self.step = self.epoch = self.batch = 0
         self._resumed: dict[str, Any] | None = None
+        self._resumed_from: str | os.PathLike[str] = ""
         self._resume_rng: tuple[Any, Any] | None = None
         self._epoch_rng: Any = None
         self.probe: AllocationProbe | None = None
@@ -161,8 +169,7 @@ class DPTTrainer:
         """
         if epochs < 1:
             raise ParameterError(f"epochs must be >= 1, got {epochs}")
-        if state_every < 0:
-            raise ParameterError(f"state_every must be >= 0, got {state_every}")
+        check_state_options(state_path, state_every)
         feeds = as_feeds(loaders, self.cfg.tasks)
         spe = count_steps(feeds, steps_per_epoch)
         if self.cfg.auto_allocation and self.probe is None and self.step == 0:
@@ -204,16 +211,8 @@ class DPTTrainer:
         """Load a state written by :meth:`save_state`; the next :meth:`fit` continues from it."""
         tree = read_state(path)
         check_resumable(self, tree, path)
-        for task, c in self.copies.items():
-            c.module.load_state_dict(tree["copies"][task])
-            c.optimizer.load_state_dict(tree["optimizers"][task])
-            if c.scheduler is not None:
-                c.scheduler.load_state_dict(tree["schedulers"][task])
-        self.masks.load({t: {n: m.to(self.device) for n, m in tree["masks"][t].items()} for t in self.cfg.tasks})
-        self.allocator.hints = {str(k): float(v) for k, v in tree["hints"].items()}
-        self.log.restore(tree["log"])
-        self.step, self.epoch, self.batch = int(tree["step"]), int(tree["epoch"]), int(tree["batch"])
-        self._resumed = tree
+        load_into(self, tree, path)
+        self._resumed, self._resumed_from = tree, path
         me = ddp.rank()
         self._resume_rng = (tree["epoch_rng"][me], tree["rng"][me])
         return self.step
@@ -251,12 +250,7 @@ class DPTTrainer:
     # the loop -------------------------------------------------------------------------------------
     def _adopt(self, schedule: Schedule, spe: int) -> None:
         if self._resumed is not None:
-            saved = self._resumed["schedule"], int(self._resumed["steps_per_epoch"])
-            if saved != (schedule.to_json(), spe):
-                raise ParameterError(
-                    f"the saved state belongs to a run with schedule {saved[0]} and {saved[1]} steps per "
-                    f"epoch, not {schedule.to_json()} and {spe}; call fit() with the same epochs and loaders"
-                )
+            check_schedule(self._resumed, schedule.to_json(), spe, self._resumed_from)
         elif self.schedule is not None and (self.schedule.to_json(), self.steps_per_epoch) != (schedule.to_json(), spe):
             raise ParameterError(
                 "this trainer already ran with another schedule (epochs or steps per epoch); masks and "

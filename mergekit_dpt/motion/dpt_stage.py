@@ -99,9 +99,9 @@ def dpt_materials(
 
     start = time.perf_counter()
     shares = parse_ratio(allocation) if isinstance(allocation, str) else allocation
-    loaders = build_loaders(spec, batch_size, seed=seed, cache_dir=cache_dir, rotate=rotate, device=device)
-    model = load_model(base, device)
+    model = load_model(base, device)  # a bad base fails before the data are built
     frozen = load_model(base, device).requires_grad_(False)
+    loaders = build_loaders(spec, batch_size, seed=seed, cache_dir=cache_dir, rotate=rotate, device=device)
     tasks: dict[str, LossFn] = {"plan": functools.partial(plan_loss, frozen=frozen, lam=lam), "pred": pred_loss}
     rates = lr or {"plan": 1e-4, "pred": 1e-4}
     trainer = DPTTrainer(model, tasks, allocation=shares, scope=scope, outside=outside, growth_fraction=growth,

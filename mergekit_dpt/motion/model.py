@@ -73,6 +73,8 @@ class MotionConfig:
                 raise ParameterError(f"{name}={getattr(self, name)} must lie in [0, 1)")
         if min(self.n_local, self.n_global, self.n_decoder, self.obs_len - 1, self.fut_len) < 1:
             raise ParameterError("layer counts, fut_len and obs_len - 1 must be positive")
+        if min(self.n_embd, self.n_head, self.n_ff, self.max_agents, self.n_joints) < 1:
+            raise ParameterError("n_embd, n_head, n_ff, max_agents and n_joints must be positive")
 
     @property
     def seq_len(self) -> int:
@@ -84,11 +86,28 @@ class MotionConfig:
 
     @classmethod
     def from_dict(cls, raw: dict[str, Any]) -> MotionConfig:
+        """The config of :meth:`to_dict`; ParameterError on an unknown key or a value of the wrong type."""
+        if not isinstance(raw, dict):
+            raise ParameterError(f"a MotionConfig is a JSON object, got {type(raw).__name__}")
         reject_unknown(raw, (f.name for f in fields(cls)), "MotionConfig key(s)")
         values = dict(raw)
+        for f in fields(cls):
+            if f.name in values and not _fits(values[f.name], f.default):
+                raise ParameterError(f"MotionConfig {f.name}={values[f.name]!r}: expected a value like {f.default!r}")
         if "cues" in values:
             values["cues"] = tuple(values["cues"])
         return cls(**values)
+
+
+def _fits(value: Any, default: Any) -> bool:
+    """Whether a JSON ``value`` has the type of a field whose default is ``default``."""
+    if isinstance(default, tuple):
+        return isinstance(value, (list, tuple)) and all(isinstance(v, str) for v in value)
+    if isinstance(default, bool) or isinstance(value, bool):
+        return isinstance(value, bool) and isinstance(default, bool)
+    if isinstance(default, float):
+        return isinstance(value, (int, float))
+    return isinstance(value, type(default))
 
 
 PRESETS: dict[str, dict[str, int]] = {
@@ -103,6 +122,17 @@ def preset(name: str, **overrides: Any) -> MotionConfig:
     if name not in PRESETS:
         raise ParameterError(f"unknown model config {name!r}; choose one of {sorted(PRESETS)}")
     return MotionConfig(**{**PRESETS[name], **overrides})
+
+
+def weight_count(cfg: MotionConfig) -> int:
+    """The entries of the weight matrices and embeddings of ``UnifiedMotionModel(cfg)``, biases and norms
+    left out: a lower bound of its ``num_params()``, cheap enough to check a config before building it."""
+    d, half = cfg.n_embd, cfg.n_embd // 2
+    block = 4 * d * d + 2 * d * cfg.n_ff  # c_attn, attn c_proj, c_fc, mlp c_proj
+    blocks = cfg.n_local + cfg.n_global + 2 * cfg.n_decoder
+    embed = (4 if cfg.displacement else 2) * d + cfg.seq_len * half + cfg.max_agents * (d - half)
+    cues = sum(CUE_DIMS[c] * d + cfg.obs_len * (cfg.n_joints if c in POSE_CUES else 1) * d for c in cfg.cues)
+    return blocks * block + embed + cues + 2 * 2 * d  # + the two heads
 
 
 class MotionOutput(NamedTuple):

@@ -14,8 +14,8 @@ from typing import Any
 
 import torch
 
-from mergekit_dpt.errors import DataError, ParameterError
-from mergekit_dpt.motion.checkpoint import load_model, read_metadata, save_model, training_data
+from mergekit_dpt.errors import CheckpointError, DataError, ParameterError
+from mergekit_dpt.motion.checkpoint import load_model, model_config, read_metadata, save_model, training_data
 from mergekit_dpt.motion.data.samples import MotionLoader
 from mergekit_dpt.motion.data.spec import DataSpec, Loaders, build_loaders, load_splits
 from mergekit_dpt.motion.losses import GameLoss
@@ -111,11 +111,11 @@ def finetune(
     """
     start = time.perf_counter()
     spec = spec or spec_of(base)
-    loaders = build_loaders(spec, batch_size, seed=train_cfg.seed, cache_dir=cache_dir, rotate=rotate,
-                            device=check_device(device))
-    torch.manual_seed(train_cfg.seed)
-    model = load_model(base, device)
+    model = load_model(base, check_device(device))  # a bad base fails before the data are built
     frozen = load_model(base, device).requires_grad_(False) if task == "plan" else None
+    loaders = build_loaders(spec, batch_size, seed=train_cfg.seed, cache_dir=cache_dir, rotate=rotate,
+                            device=device)
+    torch.manual_seed(train_cfg.seed)
     result = fit(model, finetune_steps(model, task, frozen, lam), loaders.train, loaders.val, train_cfg,
                  val_score(task), on_batch, on_epoch)
     stage = f"finetune-{task}"
@@ -125,11 +125,16 @@ def finetune(
 
 
 def spec_of(path: PathLike) -> DataSpec:
-    """The data spec a checkpoint was trained on (from its metadata)."""
-    raw = training_data(read_metadata(path))
+    """The data spec a motion-model checkpoint was trained on (from its metadata)."""
+    meta = read_metadata(path)
+    model_config(meta, path)  # a file that is no motion model says so, not "no training data"
+    raw = training_data(meta, path)
     if raw is None:
         raise DataError(f"{path} records no training data; pass --data")
-    spec = DataSpec.from_dict(raw)
+    try:
+        spec = DataSpec.from_dict(raw)
+    except DataError as exc:
+        raise CheckpointError(f"{path}: its recorded training data are unreadable ({exc}); pass --data") from None
     if spec.path and not Path(spec.path).is_dir():
         raise DataError(f"{path} was trained on {spec.path}, which is not there any more; pass --data")
     return spec
@@ -149,11 +154,12 @@ def evaluate_models(
     if not paths and spec is None:
         raise DataError("nothing to evaluate: give model files or --data for the constant-velocity baseline")
     spec = spec or spec_of(paths[0])
+    models = [(str(p), load_model(p, check_device(device))) for p in paths]  # bad files fail before the data
     samples = load_splits(spec, cache_dir)
     if split not in samples:
         raise ParameterError(f"unknown split {split!r}; choose one of {sorted(samples)}")
-    loader = MotionLoader(samples[split], batch_size, device=check_device(device))
-    rows = [(str(p), evaluate(load_model(p, device), loader)) for p in paths]
+    loader = MotionLoader(samples[split], batch_size, device=device)
+    rows = [(name, evaluate(model, loader)) for name, model in models]
     if baseline:
         rows.append(("constant velocity", evaluate(constant_velocity, loader)))
     return rows

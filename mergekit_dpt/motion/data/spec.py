@@ -10,13 +10,14 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-from dataclasses import asdict, dataclass, fields, replace
+import zipfile
+from dataclasses import MISSING, asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from mergekit_dpt.errors import DataError
+from mergekit_dpt.errors import DataError, OutputError
 from mergekit_dpt.motion.data import eth_ucy, ndjson
 from mergekit_dpt.motion.data.samples import MotionLoader, MotionSamples
 from mergekit_dpt.motion.data.simulator import CrowdSimConfig, simulate_samples
@@ -41,6 +42,11 @@ class DataSpec:
     walls: bool = True  # synthetic: the room's walls repel
     seed: int = 0  # synthetic: the simulator's seed
 
+    def __post_init__(self) -> None:
+        if self.stride < 1 or self.max_neighbours < 0 or self.n < 10 or self.peds < 1 or not self.radius >= 0:
+            raise DataError(f"bad data options in {self}: stride >= 1, max_neighbours >= 0, radius >= 0, n >= 10, "
+                            "peds >= 1")
+
     @property
     def cues(self) -> tuple[str, ...]:
         """The optional modalities this data provides (the model config's ``cues``)."""
@@ -51,14 +57,32 @@ class DataSpec:
 
     @classmethod
     def from_dict(cls, raw: dict[str, Any]) -> DataSpec:
-        known = {f.name for f in fields(cls)}
-        return cls(**{k: v for k, v in raw.items() if k in known})
+        """The spec of :meth:`to_dict` (unknown keys are ignored); DataError on a wrong kind or field type."""
+        if not isinstance(raw, dict) or raw.get("kind") not in KINDS:
+            kind = raw.get("kind") if isinstance(raw, dict) else raw
+            raise DataError(f"data kind {kind!r} is none of {KINDS}")
+        values = {f.name: raw[f.name] for f in fields(cls) if f.name in raw}
+        for f in fields(cls):
+            if f.name in values and f.default is not MISSING and not _fits(values[f.name], f.default):
+                raise DataError(f"data field {f.name!r} is {values[f.name]!r}, expected a value like {f.default!r}")
+        return cls(**values)
 
     def describe(self) -> str:
         if self.kind == "synthetic":
             return f"synthetic:n={self.n},peds={self.peds},walls={int(self.walls)},seed={self.seed}"
         fold = f" fold={self.fold}" if self.fold else ""
         return f"{self.kind}:{self.path}{fold}"
+
+
+def _fits(value: Any, default: Any) -> bool:
+    """Whether ``value`` has the JSON type of a field whose default is ``default``."""
+    if default is None:
+        return value is None or isinstance(value, str)
+    if isinstance(default, bool) or isinstance(value, bool):
+        return isinstance(value, bool) and isinstance(default, bool)
+    if isinstance(default, float):
+        return isinstance(value, (int, float))
+    return isinstance(value, type(default))
 
 
 def parse_data_spec(text: str, **options: Any) -> DataSpec:
@@ -75,14 +99,12 @@ def parse_data_spec(text: str, **options: Any) -> DataSpec:
             raise DataError(f"data spec {text!r} needs a path: {kind}:PATH")
         path = Path(rest).expanduser()
         if not path.is_dir():
-            raise DataError(f"{kind} data folder {path} not found (from --data {text!r})")
+            found = "is a file, not a folder" if path.exists() else "not found"
+            raise DataError(f"{kind} data folder {path} {found} (from --data {text!r})")
         values["path"] = str(path.resolve())
     if kind == "eth_ucy" and not values.get("fold"):
         raise DataError(f"eth_ucy data needs a held-out fold: --fold one of {sorted(eth_ucy.FOLDS)}")
-    spec = DataSpec(kind=kind, **values)
-    if spec.stride < 1 or spec.max_neighbours < 0 or spec.n < 10 or spec.peds < 1:
-        raise DataError(f"bad data options in {spec}: stride >= 1, max_neighbours >= 0, n >= 10, peds >= 1")
-    return spec
+    return DataSpec(kind=kind, **values)
 
 
 def _synthetic_options(rest: str) -> dict[str, Any]:
@@ -116,15 +138,36 @@ def load_splits(spec: DataSpec, cache_dir: Path | None = None) -> dict[str, Moti
         return _build(spec)
     key = _cache_key(spec)
     paths = {s: Path(cache_dir) / f"{spec.kind}-{key}-{s}.npz" for s in SPLITS}
-    if all(p.is_file() for p in paths.values()):
-        return {s: MotionSamples.load(p) for s, p in paths.items()}
+    cached = _read_cache(paths)
+    if cached is not None:
+        return cached
     splits = _build(spec)
-    Path(cache_dir).mkdir(parents=True, exist_ok=True)
-    for s, p in paths.items():
-        tmp = p.with_name(p.name + f".{os.getpid()}.tmp.npz")
-        splits[s].save(tmp)
-        tmp.replace(p)
+    _write_cache(splits, paths, Path(cache_dir))
     return splits
+
+
+def _read_cache(paths: dict[str, Path]) -> dict[str, MotionSamples] | None:
+    """The cached splits, or None if an entry is missing or unreadable (it is then rebuilt)."""
+    try:
+        return {s: MotionSamples.load(p) for s, p in paths.items()}
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
+        return None
+
+
+def _write_cache(splits: dict[str, MotionSamples], paths: dict[str, Path], cache_dir: Path) -> None:
+    """Each split to its cache file through a temp file beside it; OutputError if the folder is unwritable."""
+    tmp = None
+    try:
+        cache_dir.mkdir(parents=True, exist_ok=True)
+        for s, p in paths.items():
+            tmp = p.with_name(p.name + f".{os.getpid()}.tmp.npz")
+            splits[s].save(tmp)
+            tmp.replace(p)
+    except OSError as exc:
+        if tmp is not None:
+            tmp.unlink(missing_ok=True)
+        raise OutputError(f"cannot write the sample cache in {cache_dir} ({exc.strerror or exc}); pass "
+                          "--cache-dir with a writable folder, or --no-cache") from None
 
 
 def _build(spec: DataSpec) -> dict[str, MotionSamples]:
@@ -147,8 +190,9 @@ def _build(spec: DataSpec) -> dict[str, MotionSamples]:
         out = {s: ndjson.load_split(root, s, spec.kind, spec.radius, spec.max_neighbours) for s in SPLITS}
         out["train"] = out["train"].subset(np.arange(0, len(out["train"]), spec.stride))
     for s, samples in out.items():
-        if len(samples) == 0:
-            raise DataError(f"{spec.describe()}: the {s} split has no samples")
+        if len(samples) == 0:  # every file gives samples at stride 1: only a larger stride leaves none
+            raise DataError(f"{spec.describe()}: the {s} split has no samples at stride {spec.stride}; "
+                            "use a smaller --stride")
     return out
 
 
