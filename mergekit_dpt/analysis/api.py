@@ -7,6 +7,7 @@ from collections.abc import Sequence
 from mergekit_dpt.analysis.fused import fused_counts
 from mergekit_dpt.analysis.groups import GroupRules, assign_groups
 from mergekit_dpt.analysis.overlap import (
+    MAX_TASKS,
     SCOPES,
     Progress,
     build_results,
@@ -73,6 +74,9 @@ def analyze(
     """
     if len(inputs) < 2:
         raise ParameterError("analyze needs at least two task vectors (or fine-tuned checkpoints with --base)")
+    if len(inputs) > MAX_TASKS:
+        raise ParameterError(f"analyze takes at most {MAX_TASKS} task vectors at once, got {len(inputs)}; "
+                             "analyse them in smaller sets")
     if scope not in SCOPES:
         raise ParameterError(f"unknown --scope {scope!r}; choose one of {', '.join(SCOPES)}")
     percents = parse_k_list(k)

@@ -20,11 +20,13 @@ import torch
 
 from mergekit_dpt.analysis.report import GroupCounts, KResult, PairCounts
 from mergekit_dpt.buffers import Buffers
+from mergekit_dpt.errors import ParameterError
 from mergekit_dpt.select import MappingSource, Selection, TensorSource, TieRule, keep_count, select_ranks, select_scoped
 from mergekit_dpt.select.keys import key_dtype, magnitude_keys
 
 SCOPES = ("global", "group", "tensor")
 _MAX_JOINT_BINS = 1 << 20
+MAX_TASKS = _MAX_JOINT_BINS.bit_length() - 1  # one K at a time: 2 ** tasks joint bins
 
 Progress = Callable[[str, int, int], None]  # (stage, done, total)
 
@@ -45,7 +47,8 @@ def k_chunks(num_k: int, num_tasks: int) -> list[range]:
     while size > 1 and (size + 1) ** num_tasks > _MAX_JOINT_BINS:
         size -= 1
     if (size + 1) ** num_tasks > _MAX_JOINT_BINS:
-        raise ValueError(f"{num_tasks} task vectors are too many to analyse jointly (at most 19)")
+        raise ParameterError(f"{num_tasks} task vectors are too many to analyse jointly (at most {MAX_TASKS}); "
+                             "analyse them in smaller sets")
     return [range(i, min(i + size, num_k)) for i in range(0, num_k, size)]
 
 

@@ -105,7 +105,7 @@ def build_plan(
 
 
 def _warn_inputs(inputs: InputSet) -> None:
-    """Say what --allow-missing did, every tensor named, and flag an input given twice."""
+    """Say what --allow-missing did, every tensor named."""
     missing = sorted(k for k, reason in inputs.copied.items() if reason == "missing")
     if missing:
         warnings.warn(f"--allow-missing copied {len(missing)} tensor(s) that not every input holds from the base "
@@ -114,25 +114,7 @@ def _warn_inputs(inputs: InputSet) -> None:
         named = "; ".join(f"{k!r} (in {', '.join(v)})" for k, v in inputs.left_out.items())
         warnings.warn(f"--allow-missing left out {len(inputs.left_out)} tensor(s) that the base "
                       f"{inputs.base_label} lacks: {named}", stacklevel=3)
-    seen: dict[str, str] = {}
-    for t in inputs.tasks:
-        ident = _identity(t)
-        if ident is not None and ident in seen:
-            warnings.warn(f"{t.label} is given twice (also as {seen[ident]}); it counts twice in the merge",
-                          stacklevel=3)
-        elif ident is not None:
-            seen[ident] = t.label
 
-
-def _identity(task: Any) -> str | None:
-    """Same file (or same folder), whatever the spelling of its path; None for in-memory inputs."""
-    files = task.files()
-    if not files:
-        return None
-    try:
-        return ",".join(sorted(f"{os.stat(f).st_dev}:{os.stat(f).st_ino}" for f in files))
-    except OSError:
-        return None
 
 
 def _file_size(paths: Sequence[Path]) -> int:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import re
+import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -133,11 +134,27 @@ def load_inputs(
             )
         else:
             loaded.append(LoadedVector(name, _diff_vector(base_reader, reader), label, meta, False, reader))
+    _warn_duplicates(loaded)
     keys, skipped = _common_keys(loaded, allow_missing)
     tied = _aliases(base_reader, loaded)
     keys = filter_keys([k for k in keys if k not in tied], include, exclude)  # a tied weight counts once
     _check_shapes(loaded, keys)
     return LoadedInputs(loaded, keys, skipped, base_reader)
+
+
+def _warn_duplicates(loaded: Sequence[LoadedVector]) -> None:
+    """An input given twice (whatever the spelling of its path) counts twice: say so."""
+    seen: dict[str, str] = {}
+    for v in loaded:
+        files = list(getattr(v.reader, "files", []) or [])
+        try:
+            ident = ",".join(sorted(f"{os.stat(f).st_dev}:{os.stat(f).st_ino}" for f in files)) if files else None
+        except OSError:
+            ident = None
+        if ident is not None and ident in seen:
+            warnings.warn(f"{v.label} is given twice (also as {seen[ident]}); it counts twice", stacklevel=4)
+        elif ident is not None:
+            seen[ident] = v.label
 
 
 def _aliases(base: Any, loaded: Sequence[LoadedVector]) -> set[str]:
