@@ -28,6 +28,7 @@ changes mergekit's memory use and is accepted.
 from __future__ import annotations
 
 import os
+import stat
 import sys
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -70,13 +71,24 @@ class Recipe:
     source: str = "toml"  # "toml" | "mergekit"
 
 
+MAX_RECIPE_BYTES = 1_000_000
+
+
 def load_recipe(path: str | os.PathLike[str]) -> Recipe:
     """A recipe from a ``.toml`` or ``.yml``/``.yaml`` file (ParameterError on any problem)."""
     recipe_path = Path(os.fspath(path))
     try:
-        text = recipe_path.read_text(encoding="utf-8")
+        info = recipe_path.stat()
+        if not stat.S_ISREG(info.st_mode):  # a FIFO or a device would block or never end
+            raise ParameterError(f"the recipe {recipe_path} is not a regular file; give a .toml or .yml file")
+        if info.st_size > MAX_RECIPE_BYTES:
+            raise ParameterError(f"the recipe {recipe_path} has {info.st_size:,} bytes; a recipe is a small text "
+                                 f"file (at most {MAX_RECIPE_BYTES:,} bytes)")
+        text = recipe_path.read_bytes().decode("utf-8")
     except OSError as exc:
         raise ParameterError(f"cannot read the recipe {recipe_path}: {exc.strerror or exc}") from exc
+    except UnicodeDecodeError as exc:
+        raise ParameterError(f"the recipe {recipe_path} is not UTF-8 text (byte {exc.start}); save it as UTF-8") from exc
     suffix = recipe_path.suffix.lower()
     if suffix == ".toml":
         return parse_toml(text, recipe_path.parent, str(recipe_path))
