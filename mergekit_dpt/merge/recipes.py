@@ -88,7 +88,8 @@ def load_recipe(path: str | os.PathLike[str]) -> Recipe:
     except OSError as exc:
         raise ParameterError(f"cannot read the recipe {recipe_path}: {exc.strerror or exc}") from exc
     except UnicodeDecodeError as exc:
-        raise ParameterError(f"the recipe {recipe_path} is not UTF-8 text (byte {exc.start}); save it as UTF-8") from exc
+        raise ParameterError(f"the recipe {recipe_path} is not UTF-8 text (byte {exc.start}); "
+                             "save it as UTF-8") from exc
     suffix = recipe_path.suffix.lower()
     if suffix == ".toml":
         return parse_toml(text, recipe_path.parent, str(recipe_path))
