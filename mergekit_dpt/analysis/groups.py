@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import re
+import sys
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 
@@ -22,6 +23,7 @@ _NUMBERED = re.compile(r"^((?:[^.]+\.)*?)(\d+)(?:\.|$)")
 _EMBED = re.compile(r"(^|\.)(embed\w*|wte|wpe|tok_embeddings|pos_embed\w*|position_embeddings|word_embeddings)(\.|$)")
 _NORM = re.compile(r"(^|\.)(\w*norm\w*|ln_f|ln_\d*|ln)(\.|$)", re.IGNORECASE)
 _HEAD = re.compile(r"(^|\.)(lm_head|head|heads|classifier|score|output)(\.|$)")
+_DIGITS = re.compile(r"(\d+)")
 
 
 def auto_group(name: str) -> str:
@@ -54,8 +56,9 @@ class GroupRules:
     def from_pairs(cls, pairs: Iterable[Sequence[str]], source: str = "--group") -> GroupRules:
         compiled = []
         for pair in pairs:
-            if len(pair) != 2 or not pair[0]:
-                raise ParameterError(f"{source}: a group rule is NAME=REGEX, got {pair!r}")
+            if not isinstance(pair, (list, tuple)) or len(pair) != 2 or not all(isinstance(p, str) for p in pair) \
+                    or not pair[0]:
+                raise ParameterError(f"{source}: a group rule is NAME=REGEX (a name and a regex), got {pair!r}")
             name, pattern = pair[0], pair[1]
             try:
                 compiled.append((name, re.compile(pattern)))
@@ -81,7 +84,7 @@ class GroupRules:
             return None
         try:
             pairs = json.loads(raw)
-        except json.JSONDecodeError:
+        except (json.JSONDecodeError, RecursionError):  # a hostile file's metadata: fall back to auto groups
             return None
         if not isinstance(pairs, list):
             return None
@@ -94,26 +97,29 @@ class GroupRules:
         return OTHER
 
     def order(self) -> list[str]:
-        seen: list[str] = []
-        for group, _ in self.rules:
-            if group not in seen:
-                seen.append(group)
-        return [*seen, OTHER]
+        """Group names in rule order, then ``other``; each once."""
+        return list(dict.fromkeys([*(group for group, _ in self.rules), OTHER]))
 
     def to_metadata(self) -> dict[str, str]:
         return {GROUPS_METADATA_KEY: json.dumps([[g, p.pattern] for g, p in self.rules])}
 
 
-def _natural_key(text: str) -> list[object]:
-    return [int(part) if part.isdigit() else part for part in re.split(r"(\d+)", text)]
+def _natural_key(text: str) -> tuple[object, ...]:
+    """``"h.10.w"`` -> ``("h.", 10, ".w")``; the text parts are interned (a million groups share a few)."""
+    return tuple(int(part) if part.isdigit() else sys.intern(part) for part in _DIGITS.split(text))
 
 
 def assign_groups(names: Sequence[str], rules: GroupRules | None) -> tuple[dict[str, str], list[str]]:
-    """``(name -> group, groups in display order)``; groups without members are dropped."""
+    """``(name -> group, groups in display order)``; groups without members are dropped.
+
+    Linear in the number of names (plus sorting the distinct groups once); names of one group
+    share one string.
+    """
+    group_of = auto_group if rules is None else rules.group_of
+    interned: dict[str, str] = {}
+    mapping = {n: interned.setdefault(g, g) for n in names for g in (group_of(n),)}
     if rules is None:
-        mapping = {n: auto_group(n) for n in names}
-        order = sorted(set(mapping.values()), key=_natural_key)
+        order = sorted(interned, key=_natural_key)
     else:
-        mapping = {n: rules.group_of(n) for n in names}
-        order = [g for g in rules.order() if g in set(mapping.values())]
+        order = [g for g in rules.order() if g in interned]
     return mapping, order

@@ -42,18 +42,22 @@ DTYPE_CODES: Mapping[torch.dtype, str] = {dtype: code for code, dtype in SAFETEN
 """torch dtype -> safetensors dtype code (the inverse of :data:`SAFETENSORS_DTYPES`)."""
 
 
+_INT = frozenset((int,))
+
+
 def supported_dtypes() -> str:
     """The supported dtype codes, for error messages."""
     return ", ".join(SAFETENSORS_DTYPES)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class TensorInfo:
     """Name, shape and dtype of one tensor; ``numel`` and ``nbytes`` are derived from them.
 
     Build one with ``TensorInfo(name, shape, dtype)`` or :meth:`TensorInfo.of` (from a tensor). The
-    shape is normalised to a tuple of ints (a ``torch.Size`` is accepted); a negative dimension or an
-    unsupported dtype raises :class:`~mergekit_dpt.errors.ParameterError`.
+    shape is normalised to a tuple of ints (a ``torch.Size`` is accepted; a tuple of ints is kept as
+    given, so equal shapes may share one tuple); a negative dimension or an unsupported dtype raises
+    :class:`~mergekit_dpt.errors.ParameterError`. Slotted: a header may hold a million of these.
     """
 
     name: str
@@ -63,15 +67,17 @@ class TensorInfo:
     nbytes: int = field(init=False)
 
     def __post_init__(self) -> None:
-        shape = tuple(int(d) for d in self.shape)
-        if any(d < 0 for d in shape):
+        shape = self.shape
+        if type(shape) is not tuple or not set(map(type, shape)) <= _INT:  # C-level check of the common case
+            shape = tuple(map(int, shape))
+            object.__setattr__(self, "shape", shape)
+        if shape and min(shape) < 0:
             raise ParameterError(f"tensor {self.name!r}: negative dimension in shape {shape}")
         if self.dtype not in DTYPE_CODES:
             raise ParameterError(
                 f"tensor {self.name!r}: dtype {self.dtype} is not supported (supported: {supported_dtypes()})"
             )
         numel = math.prod(shape)
-        object.__setattr__(self, "shape", shape)
         object.__setattr__(self, "numel", numel)
         object.__setattr__(self, "nbytes", numel * self.dtype.itemsize)
 

@@ -10,6 +10,7 @@ which :func:`require_little_endian` checks. POSIX only (``os.preadv``/``os.pwrit
 from __future__ import annotations
 
 import os
+import stat
 import sys
 from pathlib import Path
 
@@ -25,6 +26,67 @@ def require_little_endian(error: type[MergekitDPTError] = CheckpointError) -> No
     """Refuse to run on a big-endian host: tensor bytes are copied without byte swapping."""
     if sys.byteorder != "little":
         raise error("mergekit_dpt reads and writes little-endian tensor data and needs a little-endian host")
+
+
+def open_regular(path: Path) -> int:
+    """A read-only descriptor of ``path`` after checking it is a regular file (symlinks followed).
+
+    A FIFO, device, socket or folder is refused naming it, before anything could block: the type is
+    checked with ``stat`` first, and the file is opened non-blocking and checked again with ``fstat``
+    (it may have been replaced in between). Raises :class:`CheckpointError`.
+    """
+    require_regular(path)
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
+    except OSError as exc:
+        raise CheckpointError(f"cannot open {path}: {exc.strerror}") from exc
+    try:
+        _check_mode(path, os.fstat(fd).st_mode)
+        os.set_blocking(fd, True)
+    except BaseException:
+        os.close(fd)
+        raise
+    return fd
+
+
+def require_regular(path: Path) -> None:
+    """Raise :class:`CheckpointError` unless ``path`` exists and is a regular file (symlinks followed)."""
+    try:
+        mode = os.stat(path).st_mode
+    except FileNotFoundError:
+        raise CheckpointError(f"{path}: no such file; check the path") from None
+    except OSError as exc:
+        raise CheckpointError(f"cannot open {path}: {exc.strerror}") from None
+    _check_mode(path, mode)
+
+
+def _check_mode(path: Path, mode: int) -> None:
+    if stat.S_ISREG(mode):
+        return
+    kind = (
+        "a folder" if stat.S_ISDIR(mode)
+        else "a named pipe (FIFO)" if stat.S_ISFIFO(mode)
+        else "a socket" if stat.S_ISSOCK(mode)
+        else "a device" if stat.S_ISCHR(mode) or stat.S_ISBLK(mode)
+        else "not a regular file"
+    )
+    raise CheckpointError(f"{path} is {kind}, not a checkpoint file; pass the path of the file itself")
+
+
+def read_small_file(path: Path, limit: int) -> bytes:
+    """All bytes of a regular file (an index, a config) of at most ``limit`` bytes, else :class:`CheckpointError`."""
+    fd = open_regular(path)
+    try:
+        data = bytearray()
+        while len(data) <= limit and (chunk := os.read(fd, 2**20)):
+            data += chunk
+    except OSError as exc:
+        raise CheckpointError(f"cannot read {path}: {exc.strerror}") from exc
+    finally:
+        os.close(fd)
+    if len(data) > limit:
+        raise CheckpointError(f"{path} is larger than {limit} bytes, far more than such a file needs; check the path")
+    return bytes(data)
 
 
 def byte_view(tensor: torch.Tensor) -> memoryview:

@@ -70,25 +70,27 @@ def _owners(located: Located, files: list[TensorFile]) -> dict[str, int]:
     if located.weight_map is None:
         owners = dict.fromkeys(files[0].infos, 0)
     else:
-        position = {f.path.name: i for i, f in enumerate(files)}
+        position = {shard: i for i, shard in enumerate(located.shards)}
         owners = {name: position[shard] for name, shard in located.weight_map.items()}
         _check_shards(located, files, owners)
     if not owners:
         raise CheckpointError(f"{located.files[0]} holds no tensors; an empty checkpoint cannot be merged or analysed")
-    return dict(sorted(owners.items()))
+    return {name: owners[name] for name in sorted(owners)}
 
 
 def _check_shards(located: Located, files: list[TensorFile], owners: Mapping[str, int]) -> None:
-    for i, file in enumerate(files):
-        listed = {name for name, owner in owners.items() if owner == i}
-        missing = sorted(listed - file.infos.keys())
+    listed: list[list[str]] = [[] for _ in files]
+    for name, owner in owners.items():
+        listed[owner].append(name)
+    for file, names in zip(files, listed):
+        missing = sorted(n for n in names if n not in file.infos)
         if missing:
             raise CheckpointError(
                 f"{file.path} lacks tensor(s) that {located.index} assigns to it: {format_names(missing)}; "
                 "the shard is incomplete or the index is out of date"
             )
-        extra = sorted(file.infos.keys() - listed)
-        if extra:
+        if len(file.infos) > len(names):  # every listed name is held, so there are extras
+            extra = sorted(file.infos.keys() - set(names))
             warnings.warn(
                 f"{file.path} holds tensor(s) not listed in {located.index}, ignored: {format_names(extra)}",
                 stacklevel=4,

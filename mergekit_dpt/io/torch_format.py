@@ -5,12 +5,15 @@ pickle but no tensor data; legacy (non-zip) files cannot be mapped and are read 
 contents: a flat dict of tensors, or one nested under ``"state_dict"`` (PyTorch Lightning) or
 ``"model"``, whose non-tensor siblings (epoch, optimizer state, hyper-parameters) are ignored. A pickle
 holding anything else (a whole ``nn.Module``, a crafted object carrying code) is refused with
-:class:`UnsafeCheckpointError` - it is never unpickled with ``weights_only=False``.
+:class:`UnsafeCheckpointError` - it is never unpickled with ``weights_only=False``. A file whose
+pickle does not even decode (random bytes, a cut download) is corrupt, a :class:`CheckpointError`
+(see :mod:`mergekit_dpt.io.pickles`). Only regular files are opened.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import pickle
 import re
 import warnings
@@ -21,7 +24,8 @@ import torch
 
 from mergekit_dpt.errors import CheckpointError, UnsafeCheckpointError, format_names
 from mergekit_dpt.io.info import DTYPE_CODES, TensorInfo, supported_dtypes
-from mergekit_dpt.io.rawio import byte_view
+from mergekit_dpt.io.pickles import PickleScan, scan_checkpoint, unsafe_imports
+from mergekit_dpt.io.rawio import byte_view, open_regular
 
 NESTED_KEYS = ("state_dict", "model")  # where a training checkpoint keeps its weights
 _ZIP_MAGIC = b"PK\x03\x04"
@@ -73,9 +77,16 @@ class TorchFile:
 
 
 def load_weights_only(path: Path) -> object:
-    """``torch.load(path, map_location="cpu", weights_only=True, mmap=<zip format>)`` with clear errors."""
-    with open(path, "rb") as f:
-        magic = f.read(4)
+    """``torch.load(path, map_location="cpu", weights_only=True, mmap=<zip format>)`` with clear errors.
+
+    A failure is classified by scanning the pickle: :class:`UnsafeCheckpointError` when it imports
+    code torch refuses, :class:`CheckpointError` (corrupt) when it does not decode.
+    """
+    fd = open_regular(path)  # a FIFO or device is refused before torch could block on it
+    try:
+        magic = os.pread(fd, 4, 0)
+    finally:
+        os.close(fd)
     is_zip = magic == _ZIP_MAGIC
     if not is_zip and not magic.startswith(_PICKLE_PROTO):
         raise _not_a_checkpoint(path, "it is neither a zip archive nor a pickle")
@@ -83,15 +94,36 @@ def load_weights_only(path: Path) -> object:
         with warnings.catch_warnings():
             warnings.filterwarnings("ignore", message=".*pickle protocol", category=UserWarning)
             return torch.load(path, map_location="cpu", weights_only=True, mmap=is_zip)
-    except pickle.UnpicklingError as exc:
-        if "weights only load failed" in str(exc).lower():
-            raise UnsafeCheckpointError(
-                f"refused to load {path}: it is a pickle holding more than tensors ({_refusal_reason(exc)}), "
-                f"and unpickling it could run arbitrary code. {RESAVE_HINT}"
-            ) from None
-        raise _not_a_checkpoint(path, str(exc)) from exc
     except Exception as exc:  # torch raises many types for a file that is no checkpoint
-        raise _not_a_checkpoint(path, f"{type(exc).__name__}: {exc}") from exc
+        raise classify_failure(path, exc, scan_checkpoint(path, is_zip)) from None
+
+
+def classify_failure(path: Path, exc: Exception, scan: PickleScan) -> CheckpointError:
+    """The error to report for a failed ``torch.load``: unsafe (code imported), or corrupt, or neither."""
+    unsafe = list(dict.fromkeys(unsafe_imports(scan.imports)))
+    if unsafe:
+        more = f" and {len(unsafe) - 4} more" if len(unsafe) > 4 else ""
+        names = ", ".join(f"`{name}`" for name in unsafe[:4]) + more
+        return _unsafe(path, f"it references the Python object{'s' if len(unsafe) > 1 else ''} {names}")
+    if scan.error is not None:
+        return _corrupt(path, f"its pickle does not decode: {scan.error}")
+    if isinstance(exc, pickle.UnpicklingError) and "weights only load failed" in str(exc).lower():
+        return _unsafe(path, _refusal_reason(exc))
+    return _corrupt(path, f"{type(exc).__name__}: {_first_line(exc)}")
+
+
+def _unsafe(path: Path, reason: str) -> UnsafeCheckpointError:
+    return UnsafeCheckpointError(
+        f"refused to load {path}: it is a pickle holding more than tensors ({reason}), "
+        f"and unpickling it could run arbitrary code. {RESAVE_HINT}"
+    )
+
+
+def _corrupt(path: Path, reason: str) -> CheckpointError:
+    return CheckpointError(
+        f"{path} is not a PyTorch checkpoint torch.load can read: it is corrupt or truncated ({reason}); "
+        "copy or download it again"
+    )
 
 
 def _not_a_checkpoint(path: Path, reason: str) -> CheckpointError:
@@ -99,6 +131,11 @@ def _not_a_checkpoint(path: Path, reason: str) -> CheckpointError:
         f"{path} is not a PyTorch checkpoint torch.load can read ({reason}); "
         "check the path, or copy/download the file again"
     )
+
+
+def _first_line(exc: BaseException) -> str:
+    lines = str(exc).strip().splitlines()
+    return lines[0][:200] if lines else "no details"
 
 
 def _refusal_reason(exc: BaseException) -> str:
