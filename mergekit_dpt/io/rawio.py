@@ -60,17 +60,24 @@ def require_regular(path: Path) -> None:
     _check_mode(path, mode)
 
 
-def _check_mode(path: Path, mode: int) -> None:
+def special_kind(mode: int) -> str | None:
+    """What a file of this ``st_mode`` is when it is not a regular file ("a folder", "a named pipe
+    (FIFO)", ...), or None for a regular file. Every reader refuses these before opening them."""
     if stat.S_ISREG(mode):
-        return
-    kind = (
+        return None
+    return (
         "a folder" if stat.S_ISDIR(mode)
         else "a named pipe (FIFO)" if stat.S_ISFIFO(mode)
         else "a socket" if stat.S_ISSOCK(mode)
         else "a device" if stat.S_ISCHR(mode) or stat.S_ISBLK(mode)
         else "not a regular file"
     )
-    raise CheckpointError(f"{path} is {kind}, not a checkpoint file; pass the path of the file itself")
+
+
+def _check_mode(path: Path, mode: int) -> None:
+    kind = special_kind(mode)
+    if kind is not None:
+        raise CheckpointError(f"{path} is {kind}, not a checkpoint file; pass the path of the file itself")
 
 
 def read_small_file(path: Path, limit: int) -> bytes:

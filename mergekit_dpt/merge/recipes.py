@@ -28,7 +28,6 @@ changes mergekit's memory use and is accepted.
 from __future__ import annotations
 
 import os
-import stat
 import sys
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -37,6 +36,7 @@ from pathlib import Path
 from typing import Any
 
 from mergekit_dpt.errors import ParameterError, format_names
+from mergekit_dpt.io.rawio import special_kind
 
 TOML_KEYS = ("method", "base", "output", "dtype", "seed", "max_shard_size", "include", "exclude",
              "allow_missing", "allow_nonfinite", "task_vectors", "parameters", "inputs")
@@ -79,8 +79,9 @@ def load_recipe(path: str | os.PathLike[str]) -> Recipe:
     recipe_path = Path(os.fspath(path))
     try:
         info = recipe_path.stat()
-        if not stat.S_ISREG(info.st_mode):  # a FIFO or a device would block or never end
-            raise ParameterError(f"the recipe {recipe_path} is not a regular file; give a .toml or .yml file")
+        kind = special_kind(info.st_mode)  # a FIFO or a device would block or never end
+        if kind is not None:
+            raise ParameterError(f"the recipe {recipe_path} is {kind}, not a regular file; give a .toml or .yml file")
         if info.st_size > MAX_RECIPE_BYTES:
             raise ParameterError(f"the recipe {recipe_path} has {info.st_size:,} bytes; a recipe is a small text "
                                  f"file (at most {MAX_RECIPE_BYTES:,} bytes)")

@@ -71,7 +71,7 @@ def test_a_fifo_recipe_does_not_hang(tmp_path: Path) -> None:
     os.mkfifo(fifo)
     proc = subprocess.run([sys.executable, "-m", "mergekit_dpt.cli", "merge", "--recipe", str(fifo), "-o",
                            str(tmp_path / "o.safetensors")], capture_output=True, text=True, timeout=60)
-    assert proc.returncode == 1 and "not a regular file" in proc.stderr and "Traceback" not in proc.stderr
+    assert proc.returncode == 1 and "named pipe" in proc.stderr and "Traceback" not in proc.stderr
 
 
 def test_a_huge_recipe_is_refused_without_reading_it(tmp_path: Path) -> None:

@@ -8,11 +8,11 @@ nothing can block) holding UTF-8 text without NUL bytes. :func:`read_text` retur
 from __future__ import annotations
 
 import os
-import stat
 from collections.abc import Iterator
 from pathlib import Path
 
 from mergekit_dpt.errors import DataError
+from mergekit_dpt.io.rawio import special_kind
 
 
 def require_file(path: Path, what: str) -> None:
@@ -23,10 +23,9 @@ def require_file(path: Path, what: str) -> None:
         raise DataError(f"{path} not found; expected {what}") from None
     except OSError as exc:
         raise DataError(f"{path}: cannot read it ({exc.strerror}); expected {what}") from None
-    if stat.S_ISDIR(mode):
-        raise DataError(f"{path} is a folder; expected {what}")
-    if not stat.S_ISREG(mode):
-        raise DataError(f"{path} is not a regular file (a pipe, socket or device); expected {what}")
+    kind = special_kind(mode)
+    if kind is not None:
+        raise DataError(f"{path} is {kind}, not a regular file; expected {what}")
 
 
 def read_text(path: Path, what: str) -> str:
