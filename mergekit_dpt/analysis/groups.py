@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import re
 import sys
+import warnings
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 
@@ -88,6 +89,11 @@ class GroupRules:
             return None
         if not isinstance(pairs, list):
             return None
+        risky = [p[1] for p in pairs if isinstance(p, (list, tuple)) and len(p) == 2 and _may_backtrack(p[1])]
+        if risky:  # a file's metadata must not be able to hang the reader (catastrophic backtracking)
+            warnings.warn(f"ignoring the layer-group rules stored in the checkpoint: {risky[0]!r:.80} could take "
+                          "exponential time to match; using automatic groups (pass --group to choose)", stacklevel=2)
+            return None
         return cls.from_pairs(pairs, source=f"metadata {GROUPS_METADATA_KEY}")
 
     def group_of(self, name: str) -> str:
@@ -102,6 +108,16 @@ class GroupRules:
 
     def to_metadata(self) -> dict[str, str]:
         return {GROUPS_METADATA_KEY: json.dumps([[g, p.pattern] for g, p in self.rules])}
+
+
+_NESTED_QUANTIFIER = re.compile(r"\((?:[^()\\]|\\.)*[+*}|](?:[^()\\]|\\.)*\)\s*[+*{?]")
+
+
+def _may_backtrack(pattern: object) -> bool:
+    """A stored pattern that is long, nests quantifiers (``(a+)+``) or uses back-references."""
+    if not isinstance(pattern, str):
+        return False
+    return len(pattern) > 500 or bool(_NESTED_QUANTIFIER.search(pattern)) or bool(re.search(r"\\[1-9]", pattern))
 
 
 def _natural_key(text: str) -> tuple[object, ...]:
