@@ -13,6 +13,7 @@ from typing import Any
 
 import click
 
+OUTPUT_FILES = ("results.json", "table.md", "overlap.png", "groups.png", "mask_evolution.png")
 
 @click.command("demo", context_settings={"help_option_names": ["-h", "--help"]})
 @click.option("--quick", is_flag=True, help="The small run CI uses (about a minute on 2 CPU cores).")
@@ -37,9 +38,12 @@ def demo(quick: bool, out: Path, work: Path | None, seed: int, device: str, thre
     """
     import torch
 
+    from mergekit_dpt.io.owned_files import check_owned
     from mergekit_dpt.motion.pipeline import check_device
     from mergekit_dpt.study import Reporter, StudyConfig
 
+    for name in OUTPUT_FILES:  # refused now, not after minutes of training
+        check_owned(out / name)
     if threads:
         torch.set_num_threads(threads)
     cfg = StudyConfig.for_mode("quick" if quick else "default", seed=seed)

@@ -141,7 +141,7 @@ def test_the_python_api_follows_the_rule(trio: tuple[Path, Path, Path], tmp_path
     base, plan, pred = trio
     models = tmp_path / "models"
     before = users_folder(models)
-    with pytest.raises(OutputError, match="my_finetune_A.safetensors"):
+    with pytest.raises(OutputError, match=r"my_finetune_A\.safetensors"):
         merge("task_arithmetic", base, [plan, pred]).save(models)
     with pytest.raises(OutputError, match="did not write"):
         save_file({"w": torch.ones(1)}, models / "my_finetune_A.safetensors")

@@ -21,7 +21,7 @@ def test_our_report_is_replaced_and_the_users_is_not(tmp_path: Path) -> None:
         write_owned(target, "{}\n")
     mine = tmp_path / "notes.md"
     mine.write_text("mine")
-    with pytest.raises(OutputError, match="notes.md"):
+    with pytest.raises(OutputError, match=r"notes\.md"):
         write_owned(mine, "# table\n")
     assert mine.read_text() == "mine" and target.read_text() == "edited by the user\n"
     write_owned(mine, "# table\n", overwrite=True)
@@ -41,3 +41,11 @@ def test_analyze_plot_never_replaces_a_users_image(trio: tuple[Path, Path, Path]
     for _ in range(2):  # a figure of ours is replaced by the next run
         assert cli("analyze", "--base", base, plan, pred, "--plot", fresh).exit_code == 0
     assert fresh.read_bytes().startswith(b"\x89PNG")
+
+
+def test_demo_refuses_a_users_file_in_out_before_it_trains(tmp_path: Path) -> None:
+    out = tmp_path / "demo"
+    out.mkdir()
+    (out / "table.md").write_text("my own table")
+    line = assert_user_error(cli("demo", "--quick", "--out", out, "--quiet"), out / "table.md")
+    assert "did not write" in line and (out / "table.md").read_text() == "my own table"
