@@ -7,6 +7,7 @@ to stderr. Heavy imports (torch, the model) happen inside the commands.
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TypeVar
@@ -36,6 +37,11 @@ def data_options(fn: F) -> F:
                      help="Train/val windows start every STRIDE steps (test: every step). Default 1."),
         click.option("--max-neighbours", type=click.IntRange(min=0), default=None,
                      help="Neighbour slots per sample (nearest kept). Default 16."),
+        click.option("--protocol", type=click.Choice(["dpt", "social-transmotion"]), default=None,
+                     help="jrdb/jta: how scenes become samples. dpt (default): neighbours chosen per window from "
+                          "the observed steps, nearest first, capped. social-transmotion: Social-Transmotion's "
+                          "loader (the paper's numbers): every agent within 6 m at any frame, no cap, file order; "
+                          "no rotation on JTA."),
         click.option("--cache-dir", type=click.Path(file_okay=False, path_type=Path), default=None,
                      help="Where built samples are cached "
                           "(default $MERGEKIT_DPT_CACHE or ~/.cache/mergekit_dpt/motion)."),
@@ -113,7 +119,7 @@ def pretrain_cmd(config_name: str, output: Path, lambda_col: float, planner_sign
     game = GameLoss(lam=lambda_col, planner_sign=float(planner_sign), forecaster_term=forecaster_term,
                     forecaster_lam=forecaster_lambda)
     extra = {} if dropout is None else {"dropout": dropout}
-    model_cfg = preset(config_name, cues=spec.cues, max_agents=max(64, spec.max_neighbours + 1), **extra)
+    model_cfg = preset(config_name, cues=spec.cues, max_agents=max(64, spec.agent_slots), **extra)
     with _Progress(opts["as_json"]) as progress:
         summary = pretrain(spec, model_cfg, _train_cfg(opts), output, game=game, batch_size=opts["batch_size"],
                            cache_dir=_cache(opts), device=opts["device"], rotate=not opts["no_rotate"],
@@ -165,9 +171,11 @@ def evaluate_cmd(models: tuple[Path, ...], split: str, batch_size: int, device: 
     rows = evaluate_models(list(models), spec, split=split, batch_size=batch_size, cache_dir=_cache(opts),
                            device=device)
     if as_json:
-        click.echo(json.dumps({"split": split, "rows": [{"model": n, **m.to_dict()} for n, m in rows]}, indent=2))
+        click.echo(json.dumps({"split": split, "rows": [{"model": n, **m.to_json()} for n, m in rows]}, indent=2))
     else:
         _print_table(rows, split)
+    if rows:
+        _echo_left_out(rows[0][1])  # the ground truth, hence what is left out, is the same for every row
 
 
 @motion.command("dpt")
@@ -215,8 +223,8 @@ def dpt_cmd(base: Path, output: Path, allocation: str, growth: str, forced_overl
     click.echo(f"  encoder scope {summary.scope_size:,} coordinates; masks: {share}; {summary.steps} steps in "
                f"{summary.seconds:.1f} s")
     for task, m in summary.val.items():
-        click.echo(f"  val {task} material: plan ADE {m.plan_ade:.4f} | pred ADE {m.pred_ade:.4f} | "
-                   f"collision {m.collision_rate:.4f} (GT {m.gt_collision_rate:.4f})")
+        click.echo(f"  val {task} material: plan ADE {_num(m.plan_ade)} | pred ADE {_num(m.pred_ade)} | "
+                   f"collision {_num(m.collision_rate)} (GT {_num(m.gt_collision_rate)})")
 
 
 def _spec(opts: dict[str, Any], required: bool) -> DataSpec | None:
@@ -226,12 +234,12 @@ def _spec(opts: dict[str, Any], required: bool) -> DataSpec | None:
     if opts["data"] is None:
         if required:
             raise DataError("--data is required here: synthetic, eth_ucy:PATH, jrdb:PATH or jta:PATH")
-        extra = [k for k in ("fold", "eth_source", "stride", "max_neighbours") if opts[k] is not None]
+        extra = [k for k in ("fold", "eth_source", "stride", "max_neighbours", "protocol") if opts[k] is not None]
         if extra:
             raise DataError(f"--{extra[0].replace('_', '-')} needs --data")
         return None
     return parse_data_spec(opts["data"], fold=opts["fold"], eth_source=opts["eth_source"], stride=opts["stride"],
-                           max_neighbours=opts["max_neighbours"])
+                           max_neighbours=opts["max_neighbours"], protocol=opts["protocol"])
 
 
 def _use_threads(threads: int) -> None:
@@ -290,8 +298,8 @@ class _Progress:
 
     def epoch(self, record: EpochRecord) -> None:
         losses = " ".join(f"{k} {v:.4f}" for k, v in record.losses.items())
-        self.console.print(f"epoch {record.epoch + 1}: loss {losses} | val plan ADE {record.val.plan_ade:.4f} "
-                         f"pred ADE {record.val.pred_ade:.4f} | {record.seconds:.1f} s")
+        self.console.print(f"epoch {record.epoch + 1}: loss {losses} | val plan ADE {_num(record.val.plan_ade)} "
+                           f"pred ADE {_num(record.val.pred_ade)} | {record.seconds:.1f} s")
 
 
 def _print_summary(summary: RunSummary, as_json: bool) -> None:
@@ -303,9 +311,10 @@ def _print_summary(summary: RunSummary, as_json: bool) -> None:
     click.echo(f"  data {summary.data}: {summary.n_train} training samples; model {summary.n_params:,} parameters")
     click.echo(f"  {summary.epochs} epoch(s) in {summary.wall_seconds:.1f} s ({summary.samples_per_s:.0f} samples/s); "
                f"best epoch {summary.best_epoch + 1}")
-    click.echo(f"  val: plan ADE {v.plan_ade:.4f} FDE {v.plan_fde:.4f} | pred ADE {v.pred_ade:.4f} "
-               f"FDE {v.pred_fde:.4f} | collision {v.collision_rate:.4f} (GT {v.gt_collision_rate:.4f}) "
-               f"| miss {v.miss_rate:.4f}")
+    click.echo(f"  val: plan ADE {_num(v.plan_ade)} FDE {_num(v.plan_fde)} | pred ADE {_num(v.pred_ade)} "
+               f"FDE {_num(v.pred_fde)} | collision {_num(v.collision_rate)} (GT {_num(v.gt_collision_rate)}) "
+               f"| miss {_num(v.miss_rate)}")
+    _echo_left_out(v)
 
 
 def _print_table(rows: list[tuple[str, MotionMetrics]], split: str) -> None:
@@ -317,5 +326,19 @@ def _print_table(rows: list[tuple[str, MotionMetrics]], split: str) -> None:
         table.add_column(col, justify="left" if col == "model" else "right")
     for name, m in rows:
         values = (m.plan_ade, m.plan_fde, m.collision_rate, m.gt_collision_rate, m.miss_rate, m.pred_ade, m.pred_fde)
-        table.add_row(name, *(f"{x:.4f}" for x in values))
+        table.add_row(name, *(_num(x) for x in values))
     Console(width=max(120, 60 + max(len(n) for n, _ in rows))).print(table)
+
+
+def _num(value: float) -> str:
+    """A metric for a table or log line; ``n/a`` when it had nothing to score (NaN)."""
+    return f"{value:.4f}" if math.isfinite(value) else "n/a"
+
+
+def _echo_left_out(m: MotionMetrics) -> None:
+    """One stderr line saying which ego ground-truth steps and samples were not scored, if any."""
+    if not m.n_missing_plan_steps:
+        return
+    click.echo(f"note: {m.n_missing_plan_steps} ego future step(s) without ground truth were not scored; "
+               f"{m.n_no_plan_future} of {m.n_samples} sample(s) had none (left out of ADE and collisions), "
+               f"{m.n_no_plan_final} lack the final step (left out of FDE and miss rate)", err=True)

@@ -70,7 +70,7 @@ class DPTSummary:
 
     def to_dict(self) -> dict[str, Any]:
         out = {k: v for k, v in self.__dict__.items() if k != "val"}
-        return out | {"val": {t: m.to_dict() for t, m in self.val.items()}}
+        return out | {"val": {t: m.to_json() for t, m in self.val.items()}}
 
 
 def dpt_materials(

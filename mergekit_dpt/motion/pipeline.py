@@ -51,7 +51,7 @@ class RunSummary:
 
     def to_dict(self) -> dict[str, Any]:
         out = {k: v for k, v in self.__dict__.items() if k != "val"}
-        return out | {"val": self.val.to_dict()}
+        return out | {"val": self.val.to_json()}
 
 
 def check_device(device: str) -> str:

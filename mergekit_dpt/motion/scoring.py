@@ -7,6 +7,7 @@ scale, and the base model scores 2. Lower is better.
 
 from __future__ import annotations
 
+import math
 import os
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -24,8 +25,17 @@ Score = Callable[[Mapping[str, torch.Tensor]], float]
 
 
 def relative_score(metrics: MotionMetrics, reference: MotionMetrics) -> float:
-    """Plan and prediction ADE relative to a reference model's (2.0 = as good as the reference)."""
-    return metrics.plan_ade / reference.plan_ade + metrics.pred_ade / reference.pred_ade
+    """Plan and prediction ADE relative to a reference model's (2.0 = as good as the reference).
+
+    A task the data cannot score (no valid step, so the reference's error is NaN or 0) counts as 1.
+    """
+    return _relative(metrics.plan_ade, reference.plan_ade) + _relative(metrics.pred_ade, reference.pred_ade)
+
+
+def _relative(value: float, reference: float) -> float:
+    if not math.isfinite(reference) or reference == 0:
+        return 1.0
+    return value / reference
 
 
 def model_scorer(base: str | os.PathLike[str], spec: DataSpec | None = None, *, split: str = "val",

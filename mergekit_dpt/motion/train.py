@@ -9,6 +9,7 @@ dropout and token masking, the loader draws shuffling and rotations from (seed, 
 from __future__ import annotations
 
 import functools
+import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -103,12 +104,29 @@ def finetune_steps(model: nn.Module, task: str, frozen: nn.Module | None = None,
 
 
 def val_score(task: str | None) -> Callable[[MotionMetrics], float]:
-    """Plan ADE, pred ADE, or (joint) their sum."""
+    """Plan ADE, pred ADE, or (joint) their sum.
+
+    A task with nothing to score (no valid step) adds 0; a NaN error on scored steps (a diverged
+    model) scores infinity, so it is never the best epoch.
+    """
+
+    def plan(m: MotionMetrics) -> float:
+        return _scored(m.plan_ade, m.n_samples - m.n_no_plan_future)
+
+    def pred(m: MotionMetrics) -> float:
+        return _scored(m.pred_ade, m.n_neighbour_steps)
+
     if task == "plan":
-        return lambda m: m.plan_ade
+        return plan
     if task == "pred":
-        return lambda m: m.pred_ade
-    return lambda m: m.plan_ade + m.pred_ade
+        return pred
+    return lambda m: plan(m) + pred(m)
+
+
+def _scored(value: float, count: int) -> float:
+    if not count:
+        return 0.0
+    return value if math.isfinite(value) else math.inf
 
 
 def fit(

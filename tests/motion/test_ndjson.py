@@ -77,7 +77,8 @@ def test_spec_reads_the_three_split_folders(tmp_path: Path) -> None:
         write_file(tmp_path / split / "scenes.ndjson", jta=True)
     spec = parse_data_spec(f"jta:{tmp_path}", max_neighbours=4)
     assert spec.cues == ("box3d", "box2d", "pose3d", "pose2d")
-    batch = next(iter(build_loaders(spec, 8).test))
+    with pytest.warns(UserWarning, match=r"left out 1 scene\(s\) with fewer than 21 frames"):  # one per split
+        batch = next(iter(build_loaders(spec, 8).test))
     assert batch.cues["pose2d"].shape == (1, 3, 9, 22, 2)  # trimmed to the 3 real agents
 
 
@@ -90,3 +91,32 @@ def test_missing_split_and_bad_lines(tmp_path: Path) -> None:
     bad.write_text('{"track": {"f": 0}}\n')
     with pytest.raises(DataError, match=r"bad\.ndjson:1"):
         file_samples(bad, "jrdb")
+
+
+def test_a_nan_position_is_a_missing_step_but_half_a_nan_is_an_error(tmp_path: Path) -> None:
+    lines = write_file(tmp_path / "a.ndjson").read_text().splitlines()
+    objs = [json.loads(line) for line in lines]
+    row = next(i for i, o in enumerate(objs) if o.get("track", {}).get("p") == 2 and o["track"]["f"] == 12 * STEP)
+    objs[row]["track"] |= {"x": float("nan"), "y": float("nan")}  # ped 2 not seen at future step 12
+    path = tmp_path / "b.ndjson"
+    path.write_text("".join(json.dumps(o) + "\n" for o in objs))
+    assert "NaN" in path.read_text()
+    s, _ = file_samples(path, "jrdb", max_neighbours=4)
+    assert s.valid[0, 1].tolist() == [True] * 12 + [False] + [True] * 8
+    objs[row]["track"]["y"] = 1.0
+    path.write_text("".join(json.dumps(o) + "\n" for o in objs))
+    with pytest.raises(DataError, match=rf"b\.ndjson:{row + 1}: track field 'x' is nan but the other coordinate"):
+        file_samples(path, "jrdb")
+
+
+def test_a_window_with_a_frame_gap_is_left_out_by_dpt_and_kept_by_social_transmotion(tmp_path: Path) -> None:
+    """Primary 1 and ped 2 seen at steps 0..9 and 11..21: 21 frames of the primary, one gap (step 10)."""
+    lines = [{"scene": {"id": 0, "p": 1, "s": 0, "e": 21 * STEP, "fps": 2.5}}]
+    for k in [*range(10), *range(11, 22)]:
+        lines += [{"track": track(k * STEP, p, 0.4 * k, y, False)} for p, y in ((1, 0.0), (2, 1.0))]
+    path = tmp_path / "gap.ndjson"
+    path.write_text("".join(json.dumps(o) + "\n" for o in lines))
+    with pytest.raises(DataError, match=r"none of its 1 scene\(s\).*1 window\(s\) had a gap"):
+        file_samples(path, "jrdb")
+    s, _ = file_samples(path, "jrdb", protocol="social-transmotion")
+    assert len(s) == 1 and s.meta[0].tolist() == [0, 0, 1] and s.n_agents == 2

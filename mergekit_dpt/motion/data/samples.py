@@ -1,7 +1,8 @@
 """Samples as arrays, batches as tensors, and the window rule every data source shares.
 
-A sample is one ego (slot 0) and up to N neighbours (slots 1..N, nearest first, padding last) over
-``obs_len + fut_len`` steps, in metres, centred on the ego's last observed position.
+A sample is one ego (slot 0) and up to N neighbours (slots 1..N, nearest first unless a data
+protocol orders them otherwise, padding last) over ``obs_len + fut_len`` steps, in metres, centred on
+the ego's last observed position.
 """
 
 from __future__ import annotations
@@ -23,11 +24,12 @@ SEQ_LEN = OBS_LEN + FUT_LEN
 @dataclass(frozen=True)
 class MotionSamples:
     traj: np.ndarray  # (S, A, T, 2) float32, ego-centred metres, 0 where invalid
-    valid: np.ndarray  # (S, A, T) bool; slot a is a real agent iff valid[:, a, obs_len - 1]
+    valid: np.ndarray  # (S, A, T) bool; the model takes slot a as a real agent iff valid[:, a, obs_len - 1]
     origin: np.ndarray  # (S, 2) float64 world position of the ego at the last observed step
     meta: np.ndarray  # (S, 3) int64: scene index, first frame (or step), ego id
     cues: dict[str, np.ndarray] = field(default_factory=dict)  # name -> (S, A, To, ..., c) float32
     cue_valid: dict[str, np.ndarray] = field(default_factory=dict)  # name -> (S, A, To[, J]) bool
+    notes: dict[str, int] = field(default_factory=dict)  # what the build left out: reason -> count (see LEFT_OUT)
 
     def __len__(self) -> int:
         return int(self.traj.shape[0])
@@ -44,12 +46,14 @@ class MotionSamples:
             self.meta[index],
             {k: v[index] for k, v in self.cues.items()},
             {k: v[index] for k, v in self.cue_valid.items()},
+            dict(self.notes),
         )
 
     def save(self, path: Path) -> None:
         arrays = {"traj": self.traj, "valid": self.valid, "origin": self.origin, "meta": self.meta}
         arrays |= {f"cue.{k}": v for k, v in self.cues.items()}
         arrays |= {f"cue_valid.{k}": v for k, v in self.cue_valid.items()}
+        arrays |= {f"note.{k}": np.int64(v) for k, v in self.notes.items()}
         np.savez(path, **arrays)  # type: ignore[arg-type]
 
     @classmethod
@@ -57,7 +61,8 @@ class MotionSamples:
         with np.load(path) as z:
             cues = {k[4:]: z[k] for k in z.files if k.startswith("cue.")}
             cue_valid = {k[10:]: z[k] for k in z.files if k.startswith("cue_valid.")}
-            return cls(z["traj"], z["valid"], z["origin"], z["meta"], cues, cue_valid)
+            notes = {k[5:]: int(z[k]) for k in z.files if k.startswith("note.")}
+            return cls(z["traj"], z["valid"], z["origin"], z["meta"], cues, cue_valid, notes)
 
 
 def concat(parts: list[MotionSamples]) -> MotionSamples:
@@ -74,7 +79,17 @@ def concat(parts: list[MotionSamples]) -> MotionSamples:
         np.concatenate([p.meta for p in parts]),
         {k: np.concatenate([p.cues[k] for p in parts]) for k in names},
         {k: np.concatenate([p.cue_valid[k] for p in parts]) for k in names},
+        add_notes(*(p.notes for p in parts)),
     )
+
+
+def add_notes(*notes: dict[str, int]) -> dict[str, int]:
+    """The counts of several builds added up (reasons with a zero count are dropped)."""
+    out: dict[str, int] = {}
+    for n in notes:
+        for k, v in n.items():
+            out[k] = out.get(k, 0) + v
+    return {k: v for k, v in out.items() if v}
 
 
 def pad_agents(s: MotionSamples, n_agents: int) -> MotionSamples:
@@ -155,17 +170,38 @@ class MotionBatch:
         return int(self.traj.shape[0])
 
 
-def rotate(traj: np.ndarray, angles: np.ndarray) -> np.ndarray:
-    """Rotate every sample's trajectories (S, A, T, 2) about the origin by its angle (S,)."""
+ROTATED_CUES = ("pose3d",)  # cues whose first two components are ground-plane (x, y) vectors, like the trajectory
+# box3d (h, w, l, yaw) is a displacement from the agent's own last observed box: a rotation adds the same angle
+# to every yaw, which leaves it unchanged. 2D image cues (box2d, pose2d, in pixels) are never rotated.
+
+
+def rotate(points: np.ndarray, angles: np.ndarray) -> np.ndarray:
+    """Rotate every sample's (x, y) vectors (S, ..., 2) about the origin by its angle (S,)."""
     c, s = np.cos(angles), np.sin(angles)
     rot = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2).astype(np.float32)  # (S, 2, 2)
-    return np.einsum("sij,satj->sati", rot, traj)
+    return np.einsum("sij,s...j->s...i", rot, points)
+
+
+def rotate_cue(values: np.ndarray, angles: np.ndarray) -> np.ndarray:
+    """A cue (S, A, To, ..., c >= 2) with its (x, y) components rotated by each sample's angle; the rest kept."""
+    out = values.astype(np.float32, copy=True)
+    out[..., :2] = rotate(values[..., :2], angles)
+    return out
+
+
+def occupied_slots(valid: np.ndarray) -> np.ndarray:
+    """Per sample (S,), 1 + the last slot holding an agent at some step of ``valid`` (S, A, T); 0 if none."""
+    occupied: np.ndarray = np.any(valid, axis=2)  # (S, A)
+    last = occupied.shape[1] - np.argmax(occupied[:, ::-1], axis=1)  # (S,)
+    return np.where(np.any(occupied, axis=1), last, 0)
 
 
 class MotionLoader:
     """Batches of samples; shuffling and rotation augmentation are drawn from (seed, epoch).
 
     Padding slots are trimmed to the widest sample of each batch. ``set_epoch`` changes the order.
+    Rotation turns the trajectories and the ground-plane part of every cue in ``ROTATED_CUES`` by the
+    same angle per sample, so the geometry of an agent's cues relative to its path is unchanged.
     """
 
     def __init__(
@@ -183,7 +219,7 @@ class MotionLoader:
         self.samples, self.batch_size = samples, batch_size
         self.shuffle, self.rotate, self.seed, self.device = shuffle, rotate, seed, device
         self.epoch = 0
-        self._n_agents = samples.valid[:, :, OBS_LEN - 1].sum(axis=1)  # (S,)
+        self._n_agents = occupied_slots(samples.valid)  # (S,)
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
@@ -204,12 +240,14 @@ class MotionLoader:
         s = self.samples
         A = max(int(self._n_agents[idx].max()), 1)
         traj = s.traj[idx, :A]
+        cues = {k: v[idx, :A] for k, v in s.cues.items()}
         if angles is not None:
             traj = rotate(traj, angles) * s.valid[idx, :A, :, None]
+            cues |= {k: rotate_cue(v, angles) for k, v in cues.items() if k in ROTATED_CUES}
         batch = MotionBatch(
             torch.from_numpy(np.ascontiguousarray(traj, dtype=np.float32)),
             torch.from_numpy(np.ascontiguousarray(s.valid[idx, :A])),
-            {k: torch.from_numpy(np.ascontiguousarray(v[idx, :A], dtype=np.float32)) for k, v in s.cues.items()},
+            {k: torch.from_numpy(np.ascontiguousarray(v, dtype=np.float32)) for k, v in cues.items()},
             {k: torch.from_numpy(np.ascontiguousarray(v[idx, :A])) for k, v in s.cue_valid.items()},
         )
         return batch.to(self.device)

@@ -1,8 +1,10 @@
 """Data specs (``synthetic``, ``eth_ucy:PATH``, ``jrdb:PATH``, ``jta:PATH``), built splits and their cache.
 
 ``load_splits(spec, cache_dir)`` returns the train / val / test samples of a spec. With a cache
-folder, built samples are stored there as npz files named by a hash of the spec, the builder
-version and the content of every source file, so a changed file or option rebuilds them.
+folder, built samples are stored there as npz files named by a hash of the spec (its ``protocol``
+included), the builder version and the content of every source file, so a changed file or option
+rebuilds them. What a build left out (short scenes, frames after the last window, samples without
+an origin) is one warning line per split, from the cache too.
 """
 
 from __future__ import annotations
@@ -10,6 +12,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import warnings
 import zipfile
 from dataclasses import MISSING, asdict, dataclass, fields, replace
 from pathlib import Path
@@ -18,14 +21,15 @@ from typing import Any
 import numpy as np
 
 from mergekit_dpt.errors import DataError, OutputError
-from mergekit_dpt.motion.data import eth_ucy, ndjson
+from mergekit_dpt.motion.data import eth_ucy, ndjson, protocols
 from mergekit_dpt.motion.data.samples import MotionLoader, MotionSamples
 from mergekit_dpt.motion.data.simulator import CrowdSimConfig, simulate_samples
 
 KINDS = ("synthetic", "eth_ucy", "jrdb", "jta")
 SPLITS = ("train", "val", "test")
-BUILDER_VERSION = 1  # bump when a builder's output changes: old cache entries are then ignored
+BUILDER_VERSION = 2  # bump when a builder's output changes: old cache entries are then ignored
 SYNTHETIC_OPTIONS = {"n": int, "peds": int, "walls": int, "seed": int}
+MAX_NEIGHBOURS = 16  # the default neighbour slots per sample
 
 
 @dataclass(frozen=True)
@@ -35,17 +39,36 @@ class DataSpec:
     fold: str | None = None  # eth_ucy: the held-out fold (eth, hotel, univ, zara1, zara2) or scene
     eth_source: str = "2p5fps"  # eth_ucy: "2p5fps" (true 0.4 s ETH file, default) or "sgan"
     stride: int = 1  # windows of the train and val splits start every stride steps (test: every step)
-    max_neighbours: int = 16  # neighbour slots per sample (agents = 1 + max_neighbours at most)
+    max_neighbours: int = MAX_NEIGHBOURS  # neighbour slots per sample (1 + max_neighbours agents at most); dpt only
     radius: float = 6.0  # neighbours come this close to the ego while observed (m)
     n: int = 10_000  # synthetic: samples over all splits (80 / 10 / 10, from separate episodes)
     peds: int = 16  # synthetic: pedestrians in the area (besides the robot)
     walls: bool = True  # synthetic: the room's walls repel
     seed: int = 0  # synthetic: the simulator's seed
+    protocol: str = protocols.DEFAULT_PROTOCOL  # jrdb/jta: "dpt" (ours) or "social-transmotion" (the paper's)
 
     def __post_init__(self) -> None:
         if self.stride < 1 or self.max_neighbours < 0 or self.n < 10 or self.peds < 1 or not self.radius >= 0:
             raise DataError(f"bad data options in {self}: stride >= 1, max_neighbours >= 0, radius >= 0, n >= 10, "
                             "peds >= 1")
+        rule = protocols.protocol(self.protocol)
+        if self.protocol != protocols.DEFAULT_PROTOCOL and self.kind not in ndjson.FORMATS:
+            raise DataError(f"--protocol {self.protocol} reproduces Social-Transmotion's JRDB / JTA loader; "
+                            f"{self.kind} data has only the default protocol ({protocols.DEFAULT_PROTOCOL})")
+        if rule.per_scene and self.max_neighbours != MAX_NEIGHBOURS:
+            raise DataError(f"--protocol {self.protocol} keeps every neighbour (no cap), as Social-Transmotion "
+                            "does: drop --max-neighbours, or use --protocol dpt")
+
+    @property
+    def rotates(self) -> bool:
+        """Whether training samples get the random-rotation augmentation: JRDB and the others always, JTA
+        unless the protocol says no (Social-Transmotion's JTA pipeline does not rotate)."""
+        return self.kind != "jta" or protocols.protocol(self.protocol).rotate_jta
+
+    @property
+    def agent_slots(self) -> int:
+        """Agent slots a model needs for these data: 1 + max_neighbours, or the protocol's (uncapped)."""
+        return protocols.protocol(self.protocol).agent_slots or 1 + self.max_neighbours
 
     @property
     def cues(self) -> tuple[str, ...]:
@@ -71,7 +94,8 @@ class DataSpec:
         if self.kind == "synthetic":
             return f"synthetic:n={self.n},peds={self.peds},walls={int(self.walls)},seed={self.seed}"
         fold = f" fold={self.fold}" if self.fold else ""
-        return f"{self.kind}:{self.path}{fold}"
+        protocol = f" protocol={self.protocol}" if self.protocol != protocols.DEFAULT_PROTOCOL else ""
+        return f"{self.kind}:{self.path}{fold}{protocol}"
 
 
 def _fits(value: Any, default: Any) -> bool:
@@ -135,15 +159,37 @@ def default_cache_dir() -> Path:
 def load_splits(spec: DataSpec, cache_dir: Path | None = None) -> dict[str, MotionSamples]:
     """The train, val and test samples of ``spec``, read from or written to ``cache_dir`` if given."""
     if cache_dir is None:
-        return _build(spec)
+        built = _build(spec)
+        _warn_left_out(spec, built)
+        return built
     key = _cache_key(spec)
     paths = {s: Path(cache_dir) / f"{spec.kind}-{key}-{s}.npz" for s in SPLITS}
-    cached = _read_cache(paths)
-    if cached is not None:
-        return cached
-    splits = _build(spec)
-    _write_cache(splits, paths, Path(cache_dir))
+    splits = _read_cache(paths)
+    if splits is None:
+        splits = _build(spec)
+        _write_cache(splits, paths, Path(cache_dir))
+    _warn_left_out(spec, splits)
     return splits
+
+
+LEFT_OUT = {  # MotionSamples.notes key -> what it counts
+    "short_scenes": "scene(s) with fewer than 21 frames of their primary",
+    "tail_frames": "frame(s) after the last whole 21-frame window of longer scenes",
+    "gap_windows": "window(s) with a gap in their primary's frames",
+    "no_origin": "sample(s) whose primary has no position at the last observed step (the origin)",
+}
+
+
+def _warn_left_out(spec: DataSpec, splits: dict[str, MotionSamples]) -> None:
+    """One warning per split that left something out of its samples."""
+    for name, samples in splits.items():
+        notes = samples.notes
+        parts = [f"{notes[k]} {what}" for k, what in LEFT_OUT.items() if notes.get(k)]
+        if notes.get("short_scenes"):
+            parts[0] += f" ({notes.get('short_scene_frames', 0)} frames)"
+        if parts:
+            warnings.warn(f"{spec.describe()} {name} split: {len(samples)} sample(s); left out " + "; ".join(parts),
+                          stacklevel=3)
 
 
 def _read_cache(paths: dict[str, Path]) -> dict[str, MotionSamples] | None:
@@ -187,7 +233,8 @@ def _build(spec: DataSpec) -> dict[str, MotionSamples]:
             for s in SPLITS
         }
     else:
-        out = {s: ndjson.load_split(root, s, spec.kind, spec.radius, spec.max_neighbours) for s in SPLITS}
+        out = {s: ndjson.load_split(root, s, spec.kind, spec.radius, spec.max_neighbours, spec.protocol)
+               for s in SPLITS}
         out["train"] = out["train"].subset(np.arange(0, len(out["train"]), spec.stride))
     for s, samples in out.items():
         if len(samples) == 0:  # every file gives samples at stride 1: only a larger stride leaves none
@@ -237,10 +284,12 @@ def build_loaders(
     rotate: bool = True,
     device: str = "cpu",
 ) -> Loaders:
-    """Loaders of a spec's splits: train shuffled (and rotated) from ``seed``; val and test in order."""
+    """Loaders of a spec's splits: train shuffled (and rotated, if ``rotate`` and ``spec.rotates``) from
+    ``seed``; val and test in order."""
     splits = load_splits(spec, cache_dir)
     return Loaders(
-        MotionLoader(splits["train"], batch_size, shuffle=True, rotate=rotate, seed=seed, device=device),
+        MotionLoader(splits["train"], batch_size, shuffle=True, rotate=rotate and spec.rotates, seed=seed,
+                     device=device),
         MotionLoader(splits["val"], batch_size, device=device),
         MotionLoader(splits["test"], batch_size, device=device),
     )
