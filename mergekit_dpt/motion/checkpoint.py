@@ -27,7 +27,7 @@ from mergekit_dpt.errors import (
 )
 from mergekit_dpt.io import open_checkpoint, save_file
 from mergekit_dpt.motion.model import MotionConfig, UnifiedMotionModel, layer_groups, weight_count
-from mergekit_dpt.provenance import provenance, read_provenance
+from mergekit_dpt.provenance import provenance
 
 CONFIG_KEY = "mergekit_dpt.motion_config"
 DATA_KEY = "mergekit_dpt.motion_data"
@@ -133,7 +133,3 @@ def _checked(path: PathLike, name: str, tensor: torch.Tensor) -> torch.Tensor:
         raise NonFiniteError(f"{path}: {name} holds NaN or Inf; the model cannot be used (retrain it, or take "
                              "an earlier checkpoint)")
     return tensor
-
-
-def provenance_of(path: PathLike) -> dict[str, Any] | None:
-    return read_provenance(read_metadata(path))

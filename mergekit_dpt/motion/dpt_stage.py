@@ -16,8 +16,6 @@ from fractions import Fraction
 from pathlib import Path
 from typing import Any
 
-import torch
-
 from mergekit_dpt.analysis.groups import GROUPS_METADATA_KEY
 from mergekit_dpt.errors import ParameterError
 from mergekit_dpt.motion.checkpoint import CONFIG_KEY, DATA_KEY, load_model, read_metadata
@@ -124,9 +122,3 @@ def _motion_metadata(base: PathLike) -> dict[str, str]:
     """The base's motion-model metadata, so every material loads with ``load_model``."""
     meta = read_metadata(base)
     return {k: meta[k] for k in (CONFIG_KEY, DATA_KEY, GROUPS_METADATA_KEY) if k in meta}
-
-
-def load_materials(folder: PathLike, device: str | torch.device = "cpu") -> dict[str, Any]:
-    """The plan and pred material models of a DPT output folder."""
-    root = Path(folder)
-    return {t: load_model(root / f"{t}.safetensors", device) for t in ("plan", "pred")}

@@ -14,7 +14,7 @@ import json
 import os
 import warnings
 import zipfile
-from dataclasses import MISSING, asdict, dataclass, fields, replace
+from dataclasses import MISSING, asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -293,8 +293,3 @@ def build_loaders(
         MotionLoader(splits["val"], batch_size, device=device),
         MotionLoader(splits["test"], batch_size, device=device),
     )
-
-
-def with_options(spec: DataSpec, **changes: Any) -> DataSpec:
-    """``spec`` with some fields replaced (``None`` values are ignored)."""
-    return replace(spec, **{k: v for k, v in changes.items() if v is not None})
