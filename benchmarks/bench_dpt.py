@@ -7,9 +7,10 @@ DPT step, the benchmark runs one plain step of two independent copies of the sam
 loss, backward, the same (fused) Adam step on every parameter, i.e. full masks) on the same batches, so both see the
 same machine load (the two alternate: DPT, plain, DPT, plain, ...). Reported per phase (growth,
 frozen): the median over steps of the paired ratio DPT step / adjacent plain step (robust to a busy
-machine), the median extra milliseconds, and the time DPT spent in its own work (top-K allocation,
-gradient masking, restoring Theta_0 outside the masks), measured by timing those calls on the
-trainer's own objects; plus the whole-run ratio of total times.
+machine), the median extra milliseconds, and the time DPT spent in its own work (top-K selection,
+mask updates, gradient masking, restoring Theta_0 outside the masks), measured by timing those calls
+on the trainer's own objects; plus the whole-run ratio of total times and how many selections fell
+back from the hinted gather to the radix selection.
 
 A real run grows masks over thousands of steps (the paper: 50 epochs), so each step allocates a small
 K (about 1.6k coordinates here for 1000 growth steps). A benchmark of ``--steps`` steps reproduces that
@@ -34,6 +35,10 @@ Recorded (torch 2.13 CPU, 2-core Xeon VM shared with other jobs, load ~3.3; ``--
     python benchmarks/bench_dpt.py --threads 1 --stress --steps 40   # K = 82,457 per task-step
     growth 1.27x, frozen 1.05x, whole run 1.17x
 
+After Algorithm 1 moved into ``dpt_step`` (same machine, load 2.5-4.3, two runs each, before / after
+interleaved): growth 1.13x, 1.08x before / 1.09x, 1.07x after; frozen 1.04x, 1.04x / 1.01x, 1.04x;
+whole run 1.08x, 1.07x / 1.06x, 1.07x.
+
 With two threads on that oversubscribed machine every parallel kernel waits for a descheduled thread
 (a plain step took 4.4 s instead of 0.66 s), so thread-count comparisons need a quiet machine.
 """
@@ -54,7 +59,7 @@ import torch
 from torch import nn
 
 from mergekit_dpt.dpt import DPTTrainer, StepInfo
-from mergekit_dpt.dpt.copies import adam
+from mergekit_dpt.optim import adam
 
 
 class TinyLM(nn.Module):
@@ -106,7 +111,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                          lr=1e-4, progress=False)
     times: dict[str, list[float]] = {"growth": [], "frozen": [], "plain": [], "work": []}
     work = [0.0]  # seconds in DPT's own calls during the current step
-    _time_calls(trainer, work)
+    fallbacks = _time_calls(trainer, work)
     last = [0.0]
 
     def plain_step(index: int) -> float:
@@ -126,11 +131,14 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
     last[0] = time.perf_counter()
     trainer.fit(batches, epochs=1, on_step=on_step)
-    return summarise(args, model, trainer, times)
+    return summarise(args, model, trainer, times, fallbacks[0])
 
 
-def _time_calls(trainer: DPTTrainer, work: list[float]) -> None:
-    """Add the wall time of the trainer's DPT-specific calls to ``work[0]`` (instance attributes only)."""
+def _time_calls(trainer: DPTTrainer, work: list[float]) -> list[int]:
+    """Add the wall time of the trainer's DPT-specific calls (top-K selection, mask updates, gradient
+    masking, restoring Theta_0) to ``work[0]``, wrapping instance attributes only; returns a counter of
+    the selections that fell back to the radix path."""
+    fallbacks = [0]
 
     def timed(fn: Callable[..., Any]) -> Callable[..., Any]:
         @functools.wraps(fn)
@@ -142,10 +150,19 @@ def _time_calls(trainer: DPTTrainer, work: list[float]) -> None:
                 work[0] += time.perf_counter() - start
         return wrapper
 
-    trainer._allocate = timed(trainer._allocate)  # type: ignore[method-assign]
+    select = timed(trainer.allocator.select)
+
+    def counted(*a: Any, **k: Any) -> Any:
+        alloc = select(*a, **k)
+        fallbacks[0] += not alloc.gathered
+        return alloc
+
+    trainer.allocator.select = counted  # type: ignore[method-assign]
+    trainer.masks.add = timed(trainer.masks.add)  # type: ignore[method-assign]
     for c in trainer.copies.values():
         c.masked.mask_gradients = timed(c.masked.mask_gradients)  # type: ignore[method-assign]
         c.masked.restore = timed(c.masked.restore)  # type: ignore[method-assign]
+    return fallbacks
 
 
 def _phase(times: dict[str, list[float]], phase: str, skip: int) -> dict[str, float]:
@@ -163,7 +180,7 @@ def _phase(times: dict[str, list[float]], phase: str, skip: int) -> dict[str, fl
 
 
 def summarise(
-    args: argparse.Namespace, model: nn.Module, trainer: DPTTrainer, times: dict[str, list[float]]
+    args: argparse.Namespace, model: nn.Module, trainer: DPTTrainer, times: dict[str, list[float]], fallbacks: int
 ) -> dict[str, Any]:
     skip = 2  # warm-up steps of each phase (first-touch allocations, the first radix selection)
     total_dpt = sum(times["growth"]) + sum(times["frozen"])
@@ -175,7 +192,7 @@ def summarise(
         "scope_size": trainer.masks.scope_size,
         "growth_steps": trainer.schedule.growth_steps if trainer.schedule else None,
         "k_per_step": {t: trainer.schedule.quota(t, 0) for t in trainer.cfg.tasks} if trainer.schedule else None,
-        "radix_fallbacks": trainer.allocator.fallbacks,
+        "radix_fallbacks": fallbacks,
         "growth": _phase(times, "growth", skip),
         "frozen": _phase(times, "frozen", skip),
         "ratio_run": total_dpt / sum(times["plain"]),

@@ -42,10 +42,13 @@ _LAZY: dict[str, str] = {
     "register": "mergekit_dpt.merge",
     "get_method": "mergekit_dpt.merge",
     "learn_mask": "mergekit_dpt.merge.learned_mask",
+    "DPTTrainer": "mergekit_dpt.dpt",
+    "DPTResult": "mergekit_dpt.dpt",
 }
 
 if TYPE_CHECKING:
     from mergekit_dpt.analysis import AnalysisReport, GroupRules, analyze
+    from mergekit_dpt.dpt import DPTResult, DPTTrainer
     from mergekit_dpt.io import CheckpointWriter, open_checkpoint, save_file
     from mergekit_dpt.merge import MergeResult, MethodSpec, get_method, merge, register, write_merge
     from mergekit_dpt.merge.learned_mask import learn_mask
@@ -72,6 +75,8 @@ __all__ = [
     "BaseMismatchError",
     "CheckpointError",
     "CheckpointWriter",
+    "DPTResult",
+    "DPTTrainer",
     "GroupRules",
     "KeyMismatchError",
     "MergeResult",

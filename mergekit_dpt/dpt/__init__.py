@@ -1,10 +1,12 @@
 """Disjoint Parameter Training (DPT) for any ``nn.Module``: the trainer adapter and its companions.
 
 * :class:`DPTTrainer` — Algorithm 1 of the DPT paper: N task copies, disjoint masks grown from gradient
-  magnitudes, updates confined to each mask; materials and mask files for analysis and merging.
+  magnitudes, updates confined to each mask; materials and mask files for analysis and merging. One
+  step of Algorithm 1 is :func:`mergekit_dpt.dpt.step.dpt_step`, to read beside the paper.
 * :func:`joint_reasoning` — fine-tune only the coordinates no given mask covers (the paper's JR stage).
 * :mod:`mergekit_dpt.dpt.mtl` — PCGrad and CAGrad gradient combiners for joint multi-task training.
 * Mask files: :func:`save_mask_file`, :func:`load_mask_file` (format in :mod:`mergekit_dpt.dpt.masks`).
+* Every loop takes one optimiser factory, ``optimizer(params, name)`` (:mod:`mergekit_dpt.dpt.optim`).
 """
 
 from __future__ import annotations

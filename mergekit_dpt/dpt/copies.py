@@ -9,7 +9,7 @@ the copies.
 from __future__ import annotations
 
 import copy
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -18,25 +18,8 @@ from torch import nn
 
 from mergekit_dpt.dpt.config import DPTConfig
 from mergekit_dpt.dpt.masks import MaskedParams, MaskSet
+from mergekit_dpt.dpt.optim import OptimizerFactory, SchedulerFactory, build_optimizer
 from mergekit_dpt.dpt.scope import Outside, ParamPlan
-from mergekit_dpt.errors import ParameterError
-from mergekit_dpt.optim import BETAS as _BETAS
-from mergekit_dpt.optim import adam
-
-OptimizerFactory = Callable[[list[nn.Parameter], str], torch.optim.Optimizer]
-SchedulerFactory = Callable[[torch.optim.Optimizer, str], Any]
-
-
-BETAS = _BETAS  # the DPT paper's Adam betas
-
-
-def default_optimizer(lr: Mapping[str, float]) -> OptimizerFactory:
-    """:func:`adam` with each task's learning rate."""
-
-    def make(params: list[nn.Parameter], task: str) -> torch.optim.Optimizer:
-        return adam(params, lr[task])
-
-    return make
 
 
 @dataclass
@@ -69,7 +52,6 @@ def make_copies(
         for name in plan.outside:
             param = originals[name]
             shared[id(param)] = nn.Parameter(param.detach().clone(), requires_grad=True)
-    make_opt = optimizer or default_optimizer(cfg.lr)
     copies = {}
     for task in cfg.tasks:
         module = copy.deepcopy(model, dict(shared)).to(device)
@@ -78,11 +60,7 @@ def make_copies(
             for name in plan.outside:
                 params[name].requires_grad_(False)
         trainable = [p for p in module.parameters() if p.requires_grad]
-        opt = make_opt(trainable, task)
-        if not isinstance(opt, torch.optim.Optimizer):
-            raise ParameterError(
-                f"the optimizer factory returned {type(opt).__name__} for task {task!r}, not an Optimizer"
-            )
+        opt = build_optimizer(optimizer, trainable, task, cfg.lr[task])
         scoped = {name: params[name] for name in plan.scoped}
         masked = MaskedParams(scoped, anchors, masks.masks[task], masks.counts[task])
         sched = scheduler(opt, task) if scheduler is not None else None

@@ -4,15 +4,19 @@
 serves every task. An epoch is ``steps_per_epoch`` steps (default: the length of the shortest loader);
 each epoch re-iterates every loader after calling ``set_epoch(epoch)`` on it and on its ``sampler``
 when they have one (``DistributedSampler``, the motion loaders), so shuffling can be seeded per epoch.
+:class:`ResumableBatches` hands out the batches of a whole run, step after step, and can start again
+at any saved step with the same batches and the same RNG state as the uninterrupted run.
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterable, Iterator, Mapping, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import torch
 
+from mergekit_dpt.dpt.state import capture_rng, restore_rng
 from mergekit_dpt.errors import ParameterError
 
 Loaders = Mapping[str, Iterable[Any]] | Iterable[Any]
@@ -87,6 +91,77 @@ class EpochBatches:
                     f"a loader ran out after {step_in_epoch} batches; steps_per_epoch exceeds its length"
                 ) from None
         return {task: got[key] for task, key in self._of.items()}
+
+
+@dataclass(frozen=True)
+class RNGSnapshots:
+    """The two RNG states of one process that a saved step needs (see :class:`ResumableBatches`)."""
+
+    epoch: Any  # when the epoch of the saved step began (before its loaders were iterated)
+    step: Any  # right after the saved step
+
+
+class ResumableBatches:
+    """Every step's ``task -> batch``, epoch after epoch, resumable at any step bit for bit.
+
+    Each epoch starts by recording the global RNG state (:attr:`epoch_rng`), calling ``set_epoch`` and
+    iterating the loaders anew. A state saved after a step stores :meth:`position` and, per process,
+    :attr:`epoch_rng` and the RNG state of that moment. :meth:`resume_at` with them makes the next
+    :meth:`next` restore the epoch's RNG state, iterate the epoch's loaders past the batches already
+    used (so shuffling that draws from the global RNG repeats exactly), then restore the step's RNG
+    state: the run continues as if it had never stopped.
+    """
+
+    def __init__(self) -> None:
+        self.epoch = 0
+        self.batch = 0  # batches of this epoch handed out
+        self.epoch_rng: Any = None  # the RNG state when this epoch began (None before the first)
+        self._pending: RNGSnapshots | None = None  # set by resume_at, used by the next next()
+        self._feeds: Mapping[str, Iterable[Any]] = {}
+        self._steps_per_epoch = 0
+        self._current: EpochBatches | None = None
+
+    def feed(self, feeds: Mapping[str, Iterable[Any]], steps_per_epoch: int) -> None:
+        """Read from ``feeds`` from now on (the current epoch restarts, past the batches it used)."""
+        self._feeds, self._steps_per_epoch, self._current = feeds, steps_per_epoch, None
+
+    def resume_at(self, epoch: int, batch: int, rng: RNGSnapshots) -> None:
+        """Continue after batch ``batch`` of epoch ``epoch`` of a saved run, with its RNG snapshots."""
+        self.epoch, self.batch, self._pending, self._current = epoch, batch, rng, None
+
+    def position(self) -> tuple[int, int]:
+        """``(epoch, batches of it used)``; after an epoch's last batch: ``(next epoch, 0)``."""
+        if self._steps_per_epoch and self.batch >= self._steps_per_epoch:
+            return self.epoch + 1, 0
+        return self.epoch, self.batch
+
+    def next(self) -> dict[str, Any]:
+        """The next step's ``task -> batch``."""
+        if self._steps_per_epoch and self.batch >= self._steps_per_epoch:
+            self.epoch, self.batch, self._current = self.epoch + 1, 0, None
+        if self._current is None:
+            self._current = self._start_epoch()
+        got = self._current.next(self.batch)
+        self.batch += 1
+        if self._pending is not None:  # replayed the epoch's batches up to the saved step
+            restore_rng(self._pending.step)
+            self._pending = None
+        return got
+
+    def _start_epoch(self) -> EpochBatches:
+        if self._pending is not None and self.batch == 0:  # saved at an epoch boundary
+            restore_rng(self._pending.step)
+            self._pending = None
+        if self._pending is not None:
+            self.epoch_rng = self._pending.epoch
+            restore_rng(self.epoch_rng)
+        else:
+            self.epoch_rng = capture_rng()
+        set_epoch(self._feeds, self.epoch)
+        batches = EpochBatches(self._feeds)
+        for index in range(self.batch):  # the batches used before the saved step
+            batches.next(index)
+        return batches
 
 
 def move_to(batch: Any, device: torch.device) -> Any:

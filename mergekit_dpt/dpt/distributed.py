@@ -60,13 +60,6 @@ def init_from_env(backend: str | None = None) -> bool:
     return True
 
 
-def default_device() -> torch.device:
-    """``cuda:LOCAL_RANK`` when CUDA is available, else the CPU."""
-    if torch.cuda.is_available():
-        return torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
-    return torch.device("cpu")
-
-
 def comm_device(device: torch.device) -> torch.device:
     """Where collective tensors must live: the CUDA device under nccl, else the CPU."""
     if is_distributed() and dist.get_backend() == "nccl":

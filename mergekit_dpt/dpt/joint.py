@@ -23,10 +23,10 @@ import torch
 from torch import nn
 
 from mergekit_dpt.dpt import distributed as ddp
-from mergekit_dpt.dpt.copies import OptimizerFactory, adam
 from mergekit_dpt.dpt.data import EpochBatches, as_feeds, count_steps, move_to, set_epoch
 from mergekit_dpt.dpt.log import progress_bar
 from mergekit_dpt.dpt.masks import MaskedParams, load_mask_file, union
+from mergekit_dpt.dpt.optim import OptimizerFactory, build_optimizer
 from mergekit_dpt.dpt.scope import ScopeSpec, plan_params
 from mergekit_dpt.errors import KeyMismatchError, ParameterError, ShapeMismatchError, format_names
 
@@ -63,16 +63,16 @@ def joint_reasoning(
     seed: int | None = 0,
     progress: bool = False,
 ) -> JointResult:
-    """Fine-tune the coordinates of ``model`` that no mask covers (see the module docstring)."""
+    """Fine-tune the coordinates of ``model`` that no mask covers (see the module docstring).
+
+    ``optimizer(params, "joint")`` builds the optimiser (default: Adam with ``lr``).
+    """
     if epochs < 1:
         raise ParameterError(f"epochs must be >= 1, got {epochs}")
     target = torch.device(device) if device is not None else next(model.parameters()).device
     work = copy.deepcopy(model).to(target)
     masked, trainable, n_covered, n_trainable = _confine(work, _mask_list(masks), scope)
-    if optimizer is not None:
-        opt = optimizer(trainable, "joint")
-    else:
-        opt = adam(trainable, lr)
+    opt = build_optimizer(optimizer, trainable, "joint", lr)
     if seed is not None:
         torch.manual_seed(seed)
     feeds = as_feeds(loader, ["joint"])

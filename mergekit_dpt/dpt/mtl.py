@@ -29,8 +29,8 @@ import torch
 from torch import nn
 
 from mergekit_dpt.dpt import distributed as ddp
-from mergekit_dpt.dpt.copies import adam
 from mergekit_dpt.dpt.data import EpochBatches, Loaders, as_feeds, count_steps, move_to, set_epoch
+from mergekit_dpt.dpt.optim import OptimizerFactory, build_optimizer
 from mergekit_dpt.dpt.scope import ScopeSpec, scope_predicate
 from mergekit_dpt.errors import ParameterError
 
@@ -177,7 +177,7 @@ def mtl_train(
     epochs: int = 1,
     steps_per_epoch: int | None = None,
     shared: ScopeSpec = None,
-    optimizer: Callable[[list[nn.Parameter]], torch.optim.Optimizer] | None = None,
+    optimizer: OptimizerFactory | None = None,
     lr: float = 1e-4,
     device: str | torch.device | None = None,
     seed: int | None = 0,
@@ -186,12 +186,13 @@ def mtl_train(
 
     ``shared`` selects the shared parameters by name (regex or predicate); by default a parameter is
     shared when at least two tasks give it a gradient in that step. Default combiner: :class:`SumGrad`.
+    ``optimizer(params, "mtl")`` builds the optimiser (default: Adam with ``lr``).
     """
     combine = combiner or SumGrad()
     target = torch.device(device) if device is not None else next(model.parameters()).device
     work = copy.deepcopy(model).to(target)
     named = [(n, p) for n, p in work.named_parameters() if p.requires_grad]
-    opt = optimizer([p for _, p in named]) if optimizer else adam([p for _, p in named], lr)
+    opt = build_optimizer(optimizer, [p for _, p in named], "mtl", lr)
     is_shared = scope_predicate(shared) if shared is not None else None
     if seed is not None:
         torch.manual_seed(seed)

@@ -1,33 +1,34 @@
 """What a DPT training state holds, and the checks before a run continues from one.
 
-A state (see :mod:`mergekit_dpt.dpt.state` for the file format) holds every copy's full state dict,
-every mask, every optimiser and scheduler state, the allocator's hints, the log records, the step /
-epoch / batch counters, and two RNG snapshots per rank: at the saved step, and at the start of its
-epoch. Resuming restores the epoch snapshot, re-iterates the epoch's loaders past the batches already
-used (so shuffling that draws from the global RNG repeats exactly), then restores the step snapshot:
-the resumed run ends bit-identical to an uninterrupted one. A fingerprint (the options, the scope's
-names and shapes, a SHA-256 of Theta_0's scope, the optimiser and scheduler types) and every copy's
-and mask's tensor names and shapes must match the trainer that resumes; otherwise the error names the
-file, says what differs and how to start afresh. Only a missing file means a fresh start.
+A state (:class:`DPTState`; see :mod:`mergekit_dpt.dpt.state` for the file format) holds every copy's
+full state dict, every mask, every optimiser and scheduler state, the allocator's hints, the log
+records, the step / epoch / batch counters, and two RNG snapshots per rank: at the saved step, and at
+the start of its epoch (:class:`mergekit_dpt.dpt.data.ResumableBatches` uses them to replay the
+epoch's batches: the resumed run ends bit-identical to an uninterrupted one). A fingerprint (the
+options, the scope's names and shapes, a SHA-256 of Theta_0's scope, the optimiser and scheduler
+types) and every copy's and mask's tensor names and shapes must match the trainer that resumes;
+otherwise the error names the file, says what differs and how to start afresh. Only a missing file
+means a fresh start. This module knows the state, not the trainer: the trainer builds a
+:class:`DPTState` of itself to save or to compare, and restores a checked one inside :func:`restoring`.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import os
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import torch
 
-from mergekit_dpt.dpt import distributed as ddp
+from mergekit_dpt.dpt.copies import TaskCopy
 from mergekit_dpt.dpt.masks import bits
-from mergekit_dpt.dpt.state import RESTART_HINT
+from mergekit_dpt.dpt.state import RESTART_HINT, read_state, write_state
 from mergekit_dpt.errors import CheckpointError, ParameterError, format_names
-
-if TYPE_CHECKING:
-    from mergekit_dpt.dpt.trainer import DPTTrainer
 
 STATE_VERSION = 1
 TREE_FIELDS: dict[str, type | tuple[type, ...]] = {
@@ -35,6 +36,46 @@ TREE_FIELDS: dict[str, type | tuple[type, ...]] = {
     "fingerprint": dict, "world_size": int, "copies": dict, "masks": dict, "optimizers": dict, "schedulers": dict,
     "hints": dict, "log": list, "rng": list, "epoch_rng": list,
 }
+
+
+@dataclass
+class DPTState:
+    """A DPT run's full training state (see the module docstring); tensors are not copied."""
+
+    step: int  # steps done
+    epoch: int  # the epoch of the next step
+    batch: int  # batches of that epoch already used
+    steps_per_epoch: int
+    schedule: dict[str, Any] | None  # Schedule.to_json()
+    fingerprint: dict[str, Any]  # see fingerprint()
+    world_size: int
+    copies: dict[str, Mapping[str, torch.Tensor]]  # task -> the copy's state dict
+    masks: dict[str, Mapping[str, torch.Tensor]]  # task -> scoped name -> bool mask
+    optimizers: dict[str, Any]  # task -> optimiser state dict
+    schedulers: dict[str, Any]  # task -> scheduler state dict or None
+    hints: dict[str, float]  # the allocator's hints
+    log: list[Any]  # the log records so far
+    rng: list[Any]  # per rank: the RNG state right after the saved step
+    epoch_rng: list[Any]  # per rank: the RNG state when the saved step's epoch began
+
+    def to_tree(self) -> dict[str, Any]:
+        return {"version": STATE_VERSION, **{f.name: getattr(self, f.name) for f in dataclasses.fields(self)}}
+
+    @classmethod
+    def from_tree(cls, tree: Mapping[str, Any], path: str | os.PathLike[str]) -> DPTState:
+        """The state of a tree read from ``path`` (CheckpointError naming it when damaged or foreign)."""
+        check_tree(tree, path)
+        return cls(**{key: tree[key] for key in TREE_FIELDS})
+
+
+def write_dpt_state(path: str | os.PathLike[str], state: DPTState) -> None:
+    """Write ``state`` to ``path`` atomically."""
+    write_state(path, state.to_tree())
+
+
+def read_dpt_state(path: str | os.PathLike[str]) -> DPTState:
+    """The state saved at ``path``; CheckpointError naming it if it holds no usable DPT state."""
+    return DPTState.from_tree(read_state(path), path)
 
 
 def theta0_digest(anchors: Mapping[str, torch.Tensor]) -> str:
@@ -46,40 +87,15 @@ def theta0_digest(anchors: Mapping[str, torch.Tensor]) -> str:
     return digest.hexdigest()
 
 
-def fingerprint(trainer: DPTTrainer) -> dict[str, Any]:
-    copies = trainer.copies
+def fingerprint(config: dict[str, Any], copies: Mapping[str, TaskCopy], theta0: str) -> dict[str, Any]:
+    """What a state must share with the trainer that resumes it (``theta0``: :func:`theta0_digest`)."""
+    first = next(iter(copies.values()))
     return {
-        "config": trainer.cfg.to_json(),
-        "scope": [[n, list(p.shape)] for n, p in copies[trainer.cfg.tasks[0]].scoped.items()],
-        "theta0": theta0_digest(trainer.anchors),
+        "config": config,
+        "scope": [[n, list(p.shape)] for n, p in first.scoped.items()],
+        "theta0": theta0,
         "optimizers": {t: type(c.optimizer).__name__ for t, c in copies.items()},
         "schedulers": {t: type(c.scheduler).__name__ if c.scheduler is not None else None for t, c in copies.items()},
-    }
-
-
-def state_tree(trainer: DPTTrainer, rng: list[Any], epoch_rng: list[Any]) -> dict[str, Any]:
-    """The full training state of ``trainer`` (``rng`` and ``epoch_rng``: one entry per rank)."""
-    copies = trainer.copies
-    epoch, batch = trainer.epoch, trainer.batch
-    if trainer.steps_per_epoch and batch >= trainer.steps_per_epoch:  # saved after an epoch's last step
-        epoch, batch = epoch + 1, 0
-    return {
-        "version": STATE_VERSION,
-        "step": trainer.step,
-        "epoch": epoch,
-        "batch": batch,
-        "steps_per_epoch": trainer.steps_per_epoch,
-        "schedule": trainer.schedule.to_json() if trainer.schedule else None,
-        "fingerprint": fingerprint(trainer),
-        "world_size": ddp.world_size(),
-        "copies": {t: c.module.state_dict() for t, c in copies.items()},
-        "masks": {t: dict(trainer.masks.masks[t]) for t in trainer.cfg.tasks},
-        "optimizers": {t: c.optimizer.state_dict() for t, c in copies.items()},
-        "schedulers": {t: c.scheduler.state_dict() if c.scheduler is not None else None for t, c in copies.items()},
-        "hints": dict(trainer.allocator.hints),
-        "log": list(trainer.log.records),
-        "rng": rng,
-        "epoch_rng": epoch_rng,
     }
 
 
@@ -94,27 +110,26 @@ def check_state_options(state_path: str | os.PathLike[str] | None, state_every: 
         raise ParameterError(f"state_path {state_path} is a folder; name the state file (e.g. {example})")
 
 
-def check_resumable(trainer: DPTTrainer, tree: Mapping[str, Any], path: str | os.PathLike[str]) -> None:
-    """ParameterError / CheckpointError naming ``path`` and what differs, unless ``trainer`` can continue
-    from ``tree``."""
-    check_tree(tree, path)
-    if trainer.step != 0:
+def check_resumable(saved: DPTState, mine: DPTState, path: str | os.PathLike[str]) -> None:
+    """ParameterError / CheckpointError naming ``path`` and what differs, unless the trainer whose state
+    is ``mine`` can continue from ``saved``."""
+    if mine.step != 0:
         raise ParameterError("resume() must be called on a fresh trainer, before fit()")
-    if int(tree["world_size"]) != ddp.world_size():
+    if saved.world_size != mine.world_size:
         raise ParameterError(
-            f"{path} was written by a run on {tree['world_size']} processes; resume it on as many "
-            f"(this run has {ddp.world_size()}), or, {RESTART_HINT}"
+            f"{path} was written by a run on {saved.world_size} processes; resume it on as many "
+            f"(this run has {mine.world_size}), or, {RESTART_HINT}"
         )
-    saved, mine = tree["fingerprint"], fingerprint(trainer)
+    was, now = saved.fingerprint, mine.fingerprint
     for key, what in (("config", "other options"), ("scope", "another scope (other parameter names or shapes)"),
                       ("theta0", "other starting weights (Theta_0)"), ("optimizers", "other optimisers"),
                       ("schedulers", "other LR schedulers")):
-        if key in saved and saved[key] != mine[key]:  # optimizers / schedulers: absent from older states
+        if key in was and was[key] != now[key]:  # optimizers / schedulers: absent from older states
             raise ParameterError(
-                f"{path} was written by a DPT run with {what}: {_differences(key, saved[key], mine[key])}; resume it "
+                f"{path} was written by a DPT run with {what}: {_differences(key, was[key], now[key])}; resume it "
                 f"with the same model, tasks and options, or, {RESTART_HINT}"
             )
-    _check_copies(trainer, tree, path)
+    _check_copies(saved, mine, path)
 
 
 def check_tree(tree: Mapping[str, Any], path: str | os.PathLike[str]) -> None:
@@ -136,48 +151,41 @@ def check_tree(tree: Mapping[str, Any], path: str | os.PathLike[str]) -> None:
                                   f"{RESTART_HINT}")
 
 
-def check_schedule(tree: Mapping[str, Any], schedule: dict[str, Any], spe: int, path: str | os.PathLike[str]) -> None:
+def check_schedule(saved: DPTState, schedule: dict[str, Any], spe: int, path: str | os.PathLike[str]) -> None:
     """ParameterError unless ``fit()`` was called with the schedule (epochs, steps per epoch) of the saved run."""
-    saved = {**(tree["schedule"] or {}), "steps_per_epoch": int(tree["steps_per_epoch"])}
-    mine = {**schedule, "steps_per_epoch": spe}
-    if saved != mine:
+    was = {**(saved.schedule or {}), "steps_per_epoch": int(saved.steps_per_epoch)}
+    now = {**schedule, "steps_per_epoch": spe}
+    if was != now:
         raise ParameterError(
-            f"{path} belongs to a run with another schedule: {_differences('schedule', saved, mine)}; call fit() "
+            f"{path} belongs to a run with another schedule: {_differences('schedule', was, now)}; call fit() "
             f"with the same epochs and loaders to resume it, or, {RESTART_HINT}"
         )
 
 
-def load_into(trainer: DPTTrainer, tree: Mapping[str, Any], path: str | os.PathLike[str]) -> None:
-    """Copy a checked state into ``trainer`` (CheckpointError if a part does not fit: build a new trainer)."""
+@contextmanager
+def restoring(path: str | os.PathLike[str]) -> Iterator[None]:
+    """Around copying a checked state into a trainer: a part that does not fit is a CheckpointError
+    naming ``path`` (build a new trainer)."""
     try:
-        for task, c in trainer.copies.items():
-            c.module.load_state_dict(tree["copies"][task])
-            c.optimizer.load_state_dict(tree["optimizers"][task])
-            if c.scheduler is not None:
-                c.scheduler.load_state_dict(tree["schedulers"][task])
-        trainer.masks.load({t: {n: m.to(trainer.device) for n, m in tree["masks"][t].items()}
-                            for t in trainer.cfg.tasks})
-        trainer.allocator.hints = {str(k): float(v) for k, v in tree["hints"].items()}
-        trainer.log.restore(tree["log"])
-        trainer.step, trainer.epoch, trainer.batch = int(tree["step"]), int(tree["epoch"]), int(tree["batch"])
+        yield
     except (RuntimeError, ValueError, KeyError, TypeError, IndexError, AttributeError) as exc:
         raise CheckpointError(f"{path}: damaged DPT state, cannot restore it ({type(exc).__name__}: "
                               f"{_short(str(exc))}); {RESTART_HINT}") from None
 
 
-def _check_copies(trainer: DPTTrainer, tree: Mapping[str, Any], path: str | os.PathLike[str]) -> None:
+def _check_copies(saved: DPTState, mine: DPTState, path: str | os.PathLike[str]) -> None:
     """Every task's saved copy and mask have this trainer's tensor names and shapes (masks: bool)."""
-    for task, c in trainer.copies.items():
-        for part, saved, mine in (("model copy", tree["copies"].get(task), c.module.state_dict()),
-                                  ("mask", tree["masks"].get(task), trainer.masks.masks[task])):
-            if not isinstance(saved, dict):
+    for task in mine.copies:
+        for part, was_part, now_part in (("model copy", saved.copies.get(task), mine.copies[task]),
+                                         ("mask", saved.masks.get(task), mine.masks[task])):
+            if not isinstance(was_part, dict):
                 raise CheckpointError(f"{path} holds no {part} of task {task!r}; {RESTART_HINT}")
-            now = {n: list(t.shape) for n, t in mine.items()}
-            was = {str(n): list(t.shape) if isinstance(t, torch.Tensor) else None for n, t in saved.items()}
+            now = {n: list(t.shape) for n, t in now_part.items()}
+            was = {str(n): list(t.shape) if isinstance(t, torch.Tensor) else None for n, t in was_part.items()}
             if was != now:
                 raise ParameterError(f"{path} was written for another model: the {part} of task {task!r} differs "
                                      f"({_name_diff(was, now)}); resume it with the same model, or, {RESTART_HINT}")
-            if part == "mask" and any(t.dtype != torch.bool for t in saved.values()):
+            if part == "mask" and any(t.dtype != torch.bool for t in was_part.values()):
                 raise CheckpointError(f"{path}: damaged DPT state: a mask of task {task!r} is not bool; {RESTART_HINT}")
 
 

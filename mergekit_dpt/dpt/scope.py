@@ -81,9 +81,6 @@ class ParamPlan:
     fixed: tuple[str, ...]  # never trained: requires_grad=False or not floating
     aliases: dict[str, tuple[str, ...]]  # canonical name -> every state_dict name of that tensor
 
-    def names_of(self, name: str) -> tuple[str, ...]:
-        return self.aliases.get(name, (name,))
-
 
 def plan_params(model: nn.Module, scope: ScopeSpec) -> ParamPlan:
     """Sort ``model``'s parameters; raises ParameterError when the scope holds no coordinate."""

@@ -81,15 +81,21 @@ class _Gathered:
 
 
 class TopKAllocator:
-    """Exact top-k requests over a fixed scope of tensors, with per-stream hints."""
+    """Exact top-k requests over a fixed scope of tensors, with per-stream hints.
 
-    def __init__(self, names: Sequence[str], shapes: Mapping[str, torch.Size], dtypes: Mapping[str, torch.dtype]):
+    ``gather_factor`` and ``gather_min`` bound a gather before it is pruned (see the module
+    docstring); they change the speed only, never the answer.
+    """
+
+    def __init__(
+        self, names: Sequence[str], shapes: Mapping[str, torch.Size], dtypes: Mapping[str, torch.dtype], *,
+        gather_factor: int = GATHER_FACTOR, gather_min: int = GATHER_MIN,
+    ) -> None:
         self.names = list(names)
         self.shapes = dict(shapes)
         self.kdtype = key_dtype(dtypes[n] for n in self.names)
-        self.hints: dict[str, float] = {}
-        self.gather_factor, self.gather_min = GATHER_FACTOR, GATHER_MIN
-        self.fallbacks = 0  # radix selections so far (for the benchmark)
+        self.hints: dict[str, float] = {}  # per request stream (saved with a training state)
+        self.gather_factor, self.gather_min = gather_factor, gather_min
         self._scratch: dict[torch.dtype, torch.Tensor] = {}
 
     def select(self, grads: Mapping[str, torch.Tensor | None], count: int, pool: Pool, stream: str) -> Allocation:
@@ -109,7 +115,6 @@ class TopKAllocator:
                 self.hints[stream] = next_hint
                 return alloc
         alloc = self._radix(grads, count, pool)
-        self.fallbacks += 1
         self.hints[stream] = alloc.threshold * RADIX_BACKOFF
         return alloc
 

@@ -1,15 +1,18 @@
 """Disjoint Parameter Training (DPT paper, Algorithm 1) for any ``nn.Module`` and any per-task losses.
 
 Each task t trains its own copy f_t of the model, starting from Theta_0 (the model's weights when the
-trainer is built; the model itself is never modified). Every step, for each task in the step's order:
-the loss ``loss_t(f_t, batch_t)`` and its gradient; while the masks grow, the top-K_t coordinates of
-the scope by |grad| that no task owns yet join M_t for good (exact selection across the whole scope,
-ties broken by position); then an optimiser step confined to M_t: the gradient is zeroed outside M_t,
-and afterwards every coordinate outside M_t is reset to Theta_0 bit for bit, so no optimiser state
-(momentum, Adam moments, weight decay) can move it. Per-coordinate optimiser state is also zeroed when
-a coordinate joins M_t. Budgets, quotas, order and forced overlap: :mod:`mergekit_dpt.dpt.allocation`;
-the scope and the out-of-scope policy: :mod:`mergekit_dpt.dpt.scope`. ``allocation="auto"`` picks the
-shares from a gradient probe at Theta_0 before the first step (:mod:`mergekit_dpt.dpt.probe`).
+trainer is built; the model itself is never modified). Every step is :func:`mergekit_dpt.dpt.step.dpt_step`,
+Algorithm 1 line by line: for each task in the step's order, the loss ``loss_t(f_t, batch_t)`` and its
+gradient; while the masks grow, the top-K_t coordinates of the scope by |grad| that no task owns yet
+join M_t for good (exact selection across the whole scope, ties broken by position) with zeroed
+optimiser state; then an optimiser step confined to M_t: the gradient is zeroed outside M_t, and
+afterwards every coordinate outside M_t is reset to Theta_0 bit for bit, so no optimiser state
+(momentum, Adam moments, weight decay) can move it. Budgets, quotas, order and forced overlap:
+:mod:`mergekit_dpt.dpt.allocation`; the scope and the out-of-scope policy: :mod:`mergekit_dpt.dpt.scope`.
+``allocation="auto"`` picks the shares from a gradient probe at Theta_0 before the first step
+(:mod:`mergekit_dpt.dpt.probe`). The trainer owns the bookkeeping around the step: batches and their
+RNG snapshots (:class:`mergekit_dpt.dpt.data.ResumableBatches`), the saved state
+(:class:`mergekit_dpt.dpt.resume.DPTState`), the log and the materials.
 
     trainer = DPTTrainer(model, {"plan": plan_loss, "pred": pred_loss}, scope=r"^encoder\\.",
                          lr={"plan": 5e-6, "pred": 2e-6})
@@ -32,26 +35,29 @@ from mergekit_dpt.analysis.groups import GroupRules
 from mergekit_dpt.dpt import distributed as ddp
 from mergekit_dpt.dpt.allocation import Order, Schedule
 from mergekit_dpt.dpt.config import DPTConfig
-from mergekit_dpt.dpt.copies import OptimizerFactory, SchedulerFactory, TaskCopy, make_copies
-from mergekit_dpt.dpt.data import EpochBatches, Loaders, as_feeds, count_steps, move_to, set_epoch
-from mergekit_dpt.dpt.log import ProgressHandle, StepLog, progress_bar
-from mergekit_dpt.dpt.masks import MaskSet, reset_optimizer_state
+from mergekit_dpt.dpt.copies import TaskCopy, make_copies
+from mergekit_dpt.dpt.data import Loaders, ResumableBatches, RNGSnapshots, as_feeds, count_steps, move_to
+from mergekit_dpt.dpt.log import StepLog, progress_bar
+from mergekit_dpt.dpt.masks import MaskSet
 from mergekit_dpt.dpt.materials import DPTResult
+from mergekit_dpt.dpt.optim import OptimizerFactory, SchedulerFactory
 from mergekit_dpt.dpt.probe import AllocationProbe, probe_allocation
 from mergekit_dpt.dpt.resume import (
+    DPTState,
     check_resumable,
     check_schedule,
     check_state_options,
-    load_into,
-    state_tree,
+    fingerprint,
+    read_dpt_state,
+    restoring,
     theta0_digest,
+    write_dpt_state,
 )
 from mergekit_dpt.dpt.scope import Outside, ScopeSpec, describe_scope, plan_params
-from mergekit_dpt.dpt.state import capture_rng, read_state, restore_rng, write_state
-from mergekit_dpt.dpt.topk import Allocation, TopKAllocator
+from mergekit_dpt.dpt.state import capture_rng
+from mergekit_dpt.dpt.step import LossFn, dpt_step
+from mergekit_dpt.dpt.topk import TopKAllocator
 from mergekit_dpt.errors import ParameterError
-
-LossFn = Callable[[nn.Module, Any], torch.Tensor]
 
 
 @dataclass(frozen=True)
@@ -121,11 +127,9 @@ class DPTTrainer:
         self.progress = progress and ddp.is_main()
         self.schedule: Schedule | None = None
         self.steps_per_epoch = 0
-        self.step = self.epoch = self.batch = 0
-        self._resumed: dict[str, Any] | None = None
-        self._resumed_from: str | os.PathLike[str] = ""
-        self._resume_rng: tuple[Any, Any] | None = None
-        self._epoch_rng: Any = None
+        self.step = 0
+        self.batches = ResumableBatches()
+        self._resumed: tuple[DPTState, str | os.PathLike[str]] | None = None  # the state resumed from, its file
         self.probe: AllocationProbe | None = None
         self.probe_batches = probe_batches
 
@@ -170,27 +174,39 @@ class DPTTrainer:
         if epochs < 1:
             raise ParameterError(f"epochs must be >= 1, got {epochs}")
         check_state_options(state_path, state_every)
-        feeds = as_feeds(loaders, self.cfg.tasks)
-        spe = count_steps(feeds, steps_per_epoch)
-        if self.cfg.auto_allocation and self.probe is None and self.step == 0:
-            self._probe_allocation(feeds)
-        if state_path is not None and resume and self.step == 0 and self._resumed is None and Path(state_path).exists():
-            self.resume(state_path)
-        self._adopt(Schedule.build(
-            self.cfg.tasks, self.cfg.order, self.masks.scope_size, self.cfg.shares, epochs * spe,
-            self.cfg.growth_fraction, self.cfg.forced_overlap,
-        ), spe)
+        total = self._start(loaders, epochs, steps_per_epoch, state_path if resume else None)
         for c in self.copies.values():
             c.module.train(self.cfg.train_mode)
-        total = epochs * spe
         with progress_bar(self.progress, total, self.step, "DPT") as bar:
             while self.step < total:
-                self._run_epoch(feeds, bar, state_path, state_every, on_step)
+                info = self._train_step(self.batches.next())
+                bar.step(info.phase, info.losses)
+                if state_path is not None and state_every and self.step % state_every == 0:
+                    self.save_state(state_path)
+                if on_step is not None:
+                    on_step(info)
         for c in self.copies.values():
             c.module.eval()
         if state_path is not None:
             self.save_state(state_path)
         return self.result()
+
+    def _start(self, loaders: Loaders, epochs: int, steps_per_epoch: int | None,
+               resume_from: str | os.PathLike[str] | None) -> int:
+        """Before the first step of :meth:`fit`: the allocation probe, resuming, the schedule and the
+        batches; returns the run's total steps."""
+        feeds = as_feeds(loaders, self.cfg.tasks)
+        spe = count_steps(feeds, steps_per_epoch)
+        if self.cfg.auto_allocation and self.probe is None and self.step == 0:
+            self._probe_allocation(feeds)
+        if resume_from is not None and self.step == 0 and self._resumed is None and Path(resume_from).exists():
+            self.resume(resume_from)
+        self._adopt(Schedule.build(
+            self.cfg.tasks, self.cfg.order, self.masks.scope_size, self.cfg.shares, epochs * spe,
+            self.cfg.growth_fraction, self.cfg.forced_overlap,
+        ), spe)
+        self.batches.feed(feeds, spe)
+        return epochs * spe
 
     def _probe_allocation(self, feeds: Mapping[str, Any]) -> None:
         """``allocation="auto"``: shares from a gradient probe at Theta_0 (deterministic, RNG-neutral)."""
@@ -202,20 +218,45 @@ class DPTTrainer:
 
     def save_state(self, path: str | os.PathLike[str]) -> None:
         """Write every copy, mask, optimiser/scheduler state, RNG state and counter (rank 0 writes)."""
-        tree = state_tree(self, ddp.gather_objects(capture_rng()), ddp.gather_objects(self._epoch_rng))
+        state = self._state(ddp.gather_objects(capture_rng()), ddp.gather_objects(self.batches.epoch_rng))
         if ddp.is_main():
-            write_state(path, tree)
+            write_dpt_state(path, state)
         ddp.barrier()
 
     def resume(self, path: str | os.PathLike[str]) -> int:
         """Load a state written by :meth:`save_state`; the next :meth:`fit` continues from it."""
-        tree = read_state(path)
-        check_resumable(self, tree, path)
-        load_into(self, tree, path)
-        self._resumed, self._resumed_from = tree, path
-        me = ddp.rank()
-        self._resume_rng = (tree["epoch_rng"][me], tree["rng"][me])
+        saved = read_dpt_state(path)
+        check_resumable(saved, self._state([], []), path)
+        with restoring(path):
+            for task, c in self.copies.items():
+                c.module.load_state_dict(saved.copies[task])
+                c.optimizer.load_state_dict(saved.optimizers[task])
+                if c.scheduler is not None:
+                    c.scheduler.load_state_dict(saved.schedulers[task])
+            self.masks.load({t: {n: m.to(self.device) for n, m in saved.masks[t].items()} for t in self.cfg.tasks})
+            self.allocator.hints = {str(k): float(v) for k, v in saved.hints.items()}
+            self.log.restore(saved.log)
+            self.step = int(saved.step)
+            me = ddp.rank()
+            self.batches.resume_at(int(saved.epoch), int(saved.batch), RNGSnapshots(saved.epoch_rng[me], saved.rng[me]))
+        self._resumed = (saved, path)
         return self.step
+
+    def _state(self, rng: list[Any], epoch_rng: list[Any]) -> DPTState:
+        """The training state as it is now (tensors not copied); ``rng``, ``epoch_rng``: one entry per rank."""
+        epoch, batch = self.batches.position()
+        copies = self.copies
+        return DPTState(
+            step=self.step, epoch=epoch, batch=batch, steps_per_epoch=self.steps_per_epoch,
+            schedule=self.schedule.to_json() if self.schedule else None,
+            fingerprint=fingerprint(self.cfg.to_json(), copies, theta0_digest(self.anchors)),
+            world_size=ddp.world_size(),
+            copies={t: c.module.state_dict() for t, c in copies.items()},
+            masks={t: dict(self.masks.masks[t]) for t in self.cfg.tasks},
+            optimizers={t: c.optimizer.state_dict() for t, c in copies.items()},
+            schedulers={t: c.scheduler.state_dict() if c.scheduler is not None else None for t, c in copies.items()},
+            hints=dict(self.allocator.hints), log=list(self.log.records), rng=rng, epoch_rng=epoch_rng,
+        )
 
     def result(self) -> DPTResult:
         """The materials (full state dicts), masks, log and run record as they are now."""
@@ -250,7 +291,7 @@ class DPTTrainer:
     # the loop -------------------------------------------------------------------------------------
     def _adopt(self, schedule: Schedule, spe: int) -> None:
         if self._resumed is not None:
-            check_schedule(self._resumed, schedule.to_json(), spe, self._resumed_from)
+            check_schedule(self._resumed[0], schedule.to_json(), spe, self._resumed[1])
         elif self.schedule is not None and (self.schedule.to_json(), self.steps_per_epoch) != (schedule.to_json(), spe):
             raise ParameterError(
                 "this trainer already ran with another schedule (epochs or steps per epoch); masks and "
@@ -260,99 +301,23 @@ class DPTTrainer:
             torch.manual_seed(self.cfg.seed)
         self.schedule, self.steps_per_epoch = schedule, spe
 
-    def _run_epoch(
-        self, feeds: Mapping[str, Any], bar: ProgressHandle, state_path: str | os.PathLike[str] | None,
-        state_every: int, on_step: Callable[[StepInfo], None] | None,
-    ) -> None:
-        skip = self.batch
-        if self._resume_rng is not None and skip == 0:  # saved at an epoch boundary
-            restore_rng(self._resume_rng[1])
-            self._resume_rng = None
-        if self._resume_rng is not None:
-            self._epoch_rng = self._resume_rng[0]
-            restore_rng(self._epoch_rng)
-        else:
-            self._epoch_rng = capture_rng()
-        set_epoch(feeds, self.epoch)
-        batches = EpochBatches(feeds)
-        for index in range(self.steps_per_epoch):
-            got = batches.next(index)
-            if index < skip:
-                continue
-            if self._resume_rng is not None:  # replayed the epoch's batches up to the saved step
-                restore_rng(self._resume_rng[1])
-                self._resume_rng = None
-            info = self._train_step(got)
-            bar.step(info.phase, info.losses)
-            if state_path is not None and state_every and self.step % state_every == 0:
-                self.save_state(state_path)
-            if on_step is not None:
-                on_step(info)
-        self.epoch += 1
-        self.batch = 0
-
     def _train_step(self, got: Mapping[str, Any]) -> StepInfo:
         schedule = self.schedule
         if schedule is None:
             raise RuntimeError("_train_step before fit() built a schedule")
         index = self.step
-        raw: dict[str, torch.Tensor] = {}
-        new: dict[str, int] = {}
-        for task in schedule.task_order(index):
-            quota = schedule.quota(task, index)
-            raw[task] = self._task_step(task, move_to(got[task], self.device), quota)
-            new[task] = quota
+        batch = {task: move_to(got[task], self.device) for task in schedule.task_order(index)}
+        raw = dpt_step(index, batch, self.copies, self.losses, schedule, self.masks, self.allocator,
+                       self.cfg.max_grad_norm)
         losses = dict(zip(self.cfg.tasks, ddp.mean_over_ranks([raw[t] for t in self.cfg.tasks])))
         self.step += 1
-        self.batch += 1
         if self.step == schedule.growth_steps:
             self._check_budgets(schedule)
-        info = StepInfo(self.step, self.epoch, schedule.phase(index), losses, {t: new[t] for t in self.cfg.tasks})
+        new = {t: schedule.quota(t, index) for t in self.cfg.tasks}
+        info = StepInfo(self.step, self.batches.epoch, schedule.phase(index), losses, new)
         if self.log.wants(self.step, schedule.growth_steps, schedule.total_steps):
             self.log.add(self._record(info))
         return info
-
-    def _task_step(self, task: str, batch: Any, quota: int) -> torch.Tensor:
-        c = self.copies[task]
-        c.optimizer.zero_grad(set_to_none=True)
-        loss = self.losses[task](c.module, batch)
-        if not isinstance(loss, torch.Tensor) or loss.numel() != 1 or not loss.requires_grad:
-            raise ParameterError(
-                f"the loss of task {task!r} must return a scalar tensor that requires grad (computed from "
-                f"the model it is given), got {type(loss).__name__}"
-            )
-        loss.backward()
-        ddp.average_gradients(c.trainable)
-        if quota:
-            self._allocate(c, quota)
-        c.masked.mask_gradients()
-        if self.cfg.max_grad_norm is not None:
-            torch.nn.utils.clip_grad_norm_(c.trainable, self.cfg.max_grad_norm)
-        c.optimizer.step()
-        if c.scheduler is not None:
-            c.scheduler.step()
-        c.masked.restore()
-        return loss.detach()
-
-    def _allocate(self, c: TaskCopy, quota: int) -> None:
-        schedule = self.schedule
-        if schedule is None:
-            raise RuntimeError("allocation before fit() built a schedule")
-        grads = {n: p.grad for n, p in c.scoped.items()}
-        forced = min(schedule.overlap_quota(quota), self.masks.owned_by_others_total(c.task))
-        if forced:
-            alloc = self.allocator.select(grads, forced, self.masks.owned_by_others(c.task), f"{c.task}/overlap")
-            self._grant(c, alloc, fresh=False)
-        rest = quota - forced
-        if rest > self.masks.unassigned_total():
-            raise RuntimeError(f"task {c.task!r} needs {rest} coordinates but only "
-                               f"{self.masks.unassigned_total()} are unassigned")
-        self._grant(c, self.allocator.select(grads, rest, self.masks.unassigned(), c.task), fresh=True)
-
-    def _grant(self, c: TaskCopy, alloc: Allocation, *, fresh: bool) -> None:
-        self.masks.add(c.task, alloc.index, fresh=fresh)
-        for name, index in alloc.index.items():
-            reset_optimizer_state(c.optimizer, c.scoped[name], index)
 
     def _check_budgets(self, schedule: Schedule) -> None:
         for task in self.cfg.tasks:

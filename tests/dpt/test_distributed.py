@@ -47,8 +47,8 @@ def test_two_gloo_processes_equal_one_process(tmp_path: Path) -> None:
                 assert torch.equal(ckpt.get_tensor(name), mask), (task, name)
     assert read_log(out / "log.jsonl") == reference.log  # losses are averaged over the ranks
     assert sorted(p.name for p in out.iterdir()) == [  # written once, by rank 0
-        ".mergekit_dpt-files.json", "a.mask.safetensors", "a.safetensors", "b.mask.safetensors", "b.safetensors", "base.safetensors",
-        "log.jsonl", "run.json",
+        ".mergekit_dpt-files.json", "a.mask.safetensors", "a.safetensors", "b.mask.safetensors", "b.safetensors",
+        "base.safetensors", "log.jsonl", "run.json",
     ]
     assert [p for p in tmp_path.rglob("*.safetensors") if p.parent != out] == []
 

@@ -44,10 +44,11 @@ def test_hinted_and_radix_paths_equal_select_topk(data: st.DataObject) -> None:
     eligible = {n: pool.full(n) for n in SHAPES}
     available = sum(int(e.sum()) for e in eligible.values())
     count = data.draw(st.integers(0, available))
-    allocator = TopKAllocator(list(SHAPES), SHAPES, dict.fromkeys(SHAPES, torch.float32))
-    allocator.hints["s"] = data.draw(st.sampled_from([0.0, 1e-4, 0.2, 0.3, 1.0, 2.5, 100.0]))
+    limits: dict[str, int] = {}
     if data.draw(st.booleans(), label="prune"):  # tiny limits: the gather prunes as it goes
-        allocator.gather_factor, allocator.gather_min = 1, data.draw(st.integers(0, 6))
+        limits = {"gather_factor": 1, "gather_min": data.draw(st.integers(0, 6))}
+    allocator = TopKAllocator(list(SHAPES), SHAPES, dict.fromkeys(SHAPES, torch.float32), **limits)
+    allocator.hints["s"] = data.draw(st.sampled_from([0.0, 1e-4, 0.2, 0.3, 1.0, 2.5, 100.0]))
     alloc = allocator.select(grads, count, pool, "s")
     assert _got(dict(alloc.index)) == _expected(grads, count, eligible)
     assert alloc.count == count
@@ -76,11 +77,10 @@ def test_pruned_gather_stays_exact_and_keeps_the_gather_path() -> None:
     shapes = {f"t{i}": torch.Size([500]) for i in range(6)}
     grads: dict[str, torch.Tensor | None] = {n: torch.randn(s, generator=gen) for n, s in shapes.items()}
     masks = MaskSet(["t"], shapes, torch.device("cpu"))
-    allocator = TopKAllocator(list(shapes), shapes, dict.fromkeys(shapes, torch.float32))
-    allocator.gather_factor, allocator.gather_min = 2, 0
+    allocator = TopKAllocator(list(shapes), shapes, dict.fromkeys(shapes, torch.float32), gather_factor=2, gather_min=0)
     allocator.hints["t"] = 1e-6  # far too low: almost everything qualifies until pruning raises it
     alloc = allocator.select(grads, 25, masks.unassigned(), "t")
-    assert alloc.gathered and allocator.fallbacks == 0
+    assert alloc.gathered  # answered from the pruned gather, no radix selection
     eligible = {n: masks.unassigned().full(n) for n in shapes}
     sel = select_topk(grads, count=25, eligible=eligible)
     for name in shapes:
