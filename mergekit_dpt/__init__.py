@@ -31,7 +31,7 @@ _LAZY: dict[str, str] = {
     "extract": "mergekit_dpt.taskvector.extract",
     "analyze": "mergekit_dpt.analysis",
     "AnalysisReport": "mergekit_dpt.analysis",
-    "GroupRules": "mergekit_dpt.analysis",
+    "GroupRules": "mergekit_dpt.groups",
     "TieRule": "mergekit_dpt.select",
     "select_topk": "mergekit_dpt.select",
     "topk_mask": "mergekit_dpt.select",
@@ -47,8 +47,9 @@ _LAZY: dict[str, str] = {
 }
 
 if TYPE_CHECKING:
-    from mergekit_dpt.analysis import AnalysisReport, GroupRules, analyze
+    from mergekit_dpt.analysis import AnalysisReport, analyze
     from mergekit_dpt.dpt import DPTResult, DPTTrainer
+    from mergekit_dpt.groups import GroupRules
     from mergekit_dpt.io import CheckpointWriter, open_checkpoint, save_file
     from mergekit_dpt.merge import MergeResult, MethodSpec, get_method, merge, register, write_merge
     from mergekit_dpt.merge.learned_mask import learn_mask

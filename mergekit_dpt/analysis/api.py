@@ -5,7 +5,6 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 from mergekit_dpt.analysis.fused import fused_counts
-from mergekit_dpt.analysis.groups import GroupRules, assign_groups
 from mergekit_dpt.analysis.overlap import (
     MAX_TASKS,
     SCOPES,
@@ -18,6 +17,7 @@ from mergekit_dpt.analysis.overlap import (
 )
 from mergekit_dpt.analysis.report import AnalysisReport
 from mergekit_dpt.errors import ParameterError, split_items
+from mergekit_dpt.groups import GroupRules, assign_groups
 from mergekit_dpt.select import TieRule, check_percent
 from mergekit_dpt.select.radix import scope_sizes
 from mergekit_dpt.taskvector import TaskVector

@@ -28,7 +28,7 @@ def describe(path: str, groups: tuple[str, ...] = (), tensors: bool = True,
     first group rows and sums the rest into ``"groups_more"`` (``{"groups", "tensors", "num_params"}``).
     Both keep ``inspect --no-tensors`` of a million-tensor header lean.
     """
-    from mergekit_dpt.analysis.groups import GroupRules, assign_groups
+    from mergekit_dpt.groups import GroupRules, assign_groups
     from mergekit_dpt.io import open_checkpoint
     from mergekit_dpt.provenance import read_provenance
 

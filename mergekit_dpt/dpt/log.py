@@ -8,7 +8,7 @@ Every logged step is one JSON object (one line of ``log.jsonl``)::
      "size": {"plan": 12288, "pred": 12288},               # |M_t| after the step
      "groups": {"plan": {"L0": 310, ...}, "pred": {...}}}  # |M_t| per layer group after the step
 
-``groups`` uses the layer groups of :mod:`mergekit_dpt.analysis.groups` (the user's rules, else
+``groups`` uses the layer groups of :mod:`mergekit_dpt.groups` (the user's rules, else
 ``auto_group``) and appears on growth steps only (masks do not change afterwards), so the paper's
 mask-evolution figure is ``groups[task][group]`` against ``step``. Steps are logged every
 ``log_every`` steps, plus the last growth step and the last step.
@@ -26,7 +26,7 @@ from typing import Any
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-from mergekit_dpt.analysis.groups import GroupRules, assign_groups
+from mergekit_dpt.groups import GroupRules, assign_groups
 
 
 class StepLog:

@@ -29,9 +29,9 @@ from typing import Any
 import torch
 from torch import nn
 
-from mergekit_dpt.analysis.groups import GroupRules, assign_groups
 from mergekit_dpt.dpt import distributed as ddp
 from mergekit_dpt.dpt.masks import bits, save_mask_file
+from mergekit_dpt.groups import GroupRules, assign_groups
 from mergekit_dpt.io.owned_files import write_owned
 from mergekit_dpt.provenance import provenance
 

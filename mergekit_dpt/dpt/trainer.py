@@ -31,7 +31,6 @@ from typing import Any
 import torch
 from torch import nn
 
-from mergekit_dpt.analysis.groups import GroupRules
 from mergekit_dpt.dpt import distributed as ddp
 from mergekit_dpt.dpt.allocation import Order, Schedule
 from mergekit_dpt.dpt.config import DPTConfig
@@ -58,6 +57,7 @@ from mergekit_dpt.dpt.state import capture_rng
 from mergekit_dpt.dpt.step import LossFn, dpt_step
 from mergekit_dpt.dpt.topk import TopKAllocator
 from mergekit_dpt.errors import ParameterError
+from mergekit_dpt.groups import GroupRules
 
 
 @dataclass(frozen=True)

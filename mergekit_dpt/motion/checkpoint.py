@@ -17,7 +17,6 @@ from typing import Any
 
 import torch
 
-from mergekit_dpt.analysis.groups import GROUPS_METADATA_KEY
 from mergekit_dpt.errors import (
     CheckpointError,
     KeyMismatchError,
@@ -25,6 +24,7 @@ from mergekit_dpt.errors import (
     ShapeMismatchError,
     format_names,
 )
+from mergekit_dpt.groups import GROUPS_METADATA_KEY
 from mergekit_dpt.io import open_checkpoint, save_file
 from mergekit_dpt.motion.model import MotionConfig, UnifiedMotionModel, layer_groups, weight_count
 from mergekit_dpt.provenance import provenance

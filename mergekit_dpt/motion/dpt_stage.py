@@ -16,8 +16,8 @@ from fractions import Fraction
 from pathlib import Path
 from typing import Any
 
-from mergekit_dpt.analysis.groups import GROUPS_METADATA_KEY
 from mergekit_dpt.errors import ParameterError
+from mergekit_dpt.groups import GROUPS_METADATA_KEY
 from mergekit_dpt.motion.checkpoint import CONFIG_KEY, DATA_KEY, load_model, read_metadata
 from mergekit_dpt.motion.data.spec import DataSpec, build_loaders
 from mergekit_dpt.motion.losses import plan_loss, pred_loss

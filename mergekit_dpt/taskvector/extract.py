@@ -11,8 +11,8 @@ from pathlib import Path
 
 import torch
 
-from mergekit_dpt.analysis.groups import GROUPS_METADATA_KEY
 from mergekit_dpt.errors import NonFiniteError, ParameterError
+from mergekit_dpt.groups import GROUPS_METADATA_KEY
 from mergekit_dpt.provenance import METADATA_KEY, provenance
 from mergekit_dpt.taskvector.loading import TASK_VECTOR_KIND, base_identity, filter_keys, load_inputs
 from mergekit_dpt.taskvector.source import check_finite

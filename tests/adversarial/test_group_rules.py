@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from mergekit_dpt.analysis.groups import GROUPS_METADATA_KEY, GroupRules
+from mergekit_dpt.groups import GROUPS_METADATA_KEY, GroupRules
 from mergekit_dpt.io import save_file
 from tests.adversarial.contract import cli
 

@@ -2,8 +2,8 @@ from __future__ import annotations
 
 import pytest
 
-from mergekit_dpt.analysis.groups import GroupRules, assign_groups, auto_group
 from mergekit_dpt.errors import ParameterError
+from mergekit_dpt.groups import GroupRules, assign_groups, auto_group
 
 
 @pytest.mark.parametrize(

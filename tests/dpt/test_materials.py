@@ -10,8 +10,8 @@ import pytest
 import torch
 
 from mergekit_dpt.analysis import analyze
-from mergekit_dpt.analysis.groups import GROUPS_METADATA_KEY, GroupRules
 from mergekit_dpt.dpt import DPTTrainer, load_mask_file, read_log
+from mergekit_dpt.groups import GROUPS_METADATA_KEY, GroupRules
 from mergekit_dpt.io import open_checkpoint
 from mergekit_dpt.provenance import read_provenance
 from tests.dpt.dpthelpers import TASKS2, TinyNet, make_batches

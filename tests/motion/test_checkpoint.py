@@ -6,8 +6,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from mergekit_dpt.analysis.groups import GroupRules
 from mergekit_dpt.errors import CheckpointError, KeyMismatchError
+from mergekit_dpt.groups import GroupRules
 from mergekit_dpt.io import open_checkpoint, save_file
 from mergekit_dpt.motion import load_model, save_model
 from mergekit_dpt.motion.model import UnifiedMotionModel
