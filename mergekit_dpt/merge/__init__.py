@@ -2,7 +2,9 @@
 
 * :func:`merge` / :func:`write_merge` / :class:`MergeResult`: the Python twin of ``dptmerge merge``;
 * :class:`MethodSpec`, :func:`register`, :func:`get_method`, :func:`default_registry`: the registry
-  (plugins arrive through the entry-point group ``mergekit_dpt.methods``);
+  (plugins arrive through the entry-point group ``mergekit_dpt.methods``); a method is
+  ``combine(base, deltas, weights, params, stats) -> merged delta`` on plain tensors, plus an
+  optional :class:`Request` for whole-model statistics (a :class:`TopK` selection, the majority sign);
 * :mod:`.steps`: trim, random_keep, drop_and_rescale, elect_sign, disjoint_merge, stitch, ...;
 * :mod:`.recipes`: TOML recipes and mergekit-style YAML;
 * :mod:`.learned_mask`: Localize-and-Stitch masks learned from data.
@@ -11,7 +13,7 @@
 from __future__ import annotations
 
 from mergekit_dpt.merge.api import MergeResult, build_plan, merge, write_merge
-from mergekit_dpt.merge.context import TaskTensor, TensorContext
+from mergekit_dpt.merge.context import TaskTensor, TensorStats
 from mergekit_dpt.merge.engine import MergePlan, MergeSummary, ProgressEvent
 from mergekit_dpt.merge.params import PerTask, param
 from mergekit_dpt.merge.registry import (
@@ -23,7 +25,7 @@ from mergekit_dpt.merge.registry import (
     method_names,
     register,
 )
-from mergekit_dpt.merge.stats import ModelSum, TopK
+from mergekit_dpt.merge.stats import Request, TopK
 
 __all__ = [
     "ENTRY_POINT_GROUP",
@@ -31,12 +33,12 @@ __all__ = [
     "MergeResult",
     "MergeSummary",
     "MethodSpec",
-    "ModelSum",
     "PerTask",
     "ProgressEvent",
     "Registry",
+    "Request",
     "TaskTensor",
-    "TensorContext",
+    "TensorStats",
     "TopK",
     "build_plan",
     "default_registry",

@@ -83,8 +83,6 @@ def build_plan(
     spec = get_method(method)
     num = len(inputs)
     parsed: Any = parse_params(spec.params, dict(params or {}), max(num, 1), spec.name)
-    if num < spec.min_tasks:
-        raise ParameterError(f"method {spec.name!r} needs at least {spec.min_tasks} input(s), got {num}")
     weight_tuple = parse_weights(weights, num)
     if spec.validate is not None:
         spec.validate(parsed, weight_tuple)

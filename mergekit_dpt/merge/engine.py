@@ -3,17 +3,19 @@
 One merge = a :class:`MergePlan` (method, validated parameters, weights, seed, opened inputs) run in
 passes over the inputs, tensor by tensor:
 
-1. global top-K statistics (if the method asks for them): one :func:`select_scoped` call per tie
-   rule, exact, two streaming passes for float32 whatever the number of tasks;
-2. model-wide sums (if asked for, e.g. the TIES majority sign): one pass;
+1. a global top-K selection per task (if the method asks for one): one :func:`select_scoped`
+   call, exact, two streaming passes for float32 whatever the number of tasks;
+2. the TIES majority sign (if asked for): one pass;
 3. the merge pass: for each tensor, read the base and every task's delta into reused buffers,
-   restrict to DPT masks, run the method's ``prepare`` and per-tensor selections, ``combine``, add
-   the base, cast to the output dtype, hand to the writer.
+   restrict to DPT masks, run the method's ``prepare``, trim every delta to its top-K selection,
+   ``combine`` (on flat slices of ``CHUNK`` entries for an ``elementwise`` method, else on the
+   whole tensor), add the base, cast to the output dtype, hand to the writer.
 
 Peak memory is about (tasks + 2) x the largest tensor (base, deltas, result) plus chunk-sized
-temporaries; nothing scales with the number of tensors. Non-floating tensors, tensors excluded by
-``--include``/``--exclude`` or missing from an input (``--allow-missing``) are copied from the base;
-tied aliases are merged once and written again under each name.
+temporaries for elementwise methods (a whole-tensor method's own temporaries come on top); nothing
+scales with the number of tensors. Non-floating tensors, tensors excluded by ``--include``/``--exclude``
+or missing from an input (``--allow-missing``) are copied from the base; tied aliases are merged
+once and written again under each name.
 """
 
 from __future__ import annotations
@@ -28,10 +30,19 @@ import torch
 
 from mergekit_dpt.errors import NonFiniteError, ParameterError
 from mergekit_dpt.io import TensorInfo
-from mergekit_dpt.merge.context import TaskTensor, TensorContext
+from mergekit_dpt.merge import steps
+from mergekit_dpt.merge.context import TaskTensor, TensorStats
 from mergekit_dpt.merge.reading import Fetched, InputSet, all_finite
 from mergekit_dpt.merge.registry import MethodSpec
-from mergekit_dpt.merge.stats import ModelSum, Statistics, TopK, global_selections, tensor_selections
+from mergekit_dpt.merge.selection import chunk_slices, keeps_zeros, selection_mask, shrink_to_selection
+from mergekit_dpt.merge.stats import (
+    MAJORITY,
+    Request,
+    Statistics,
+    global_selections,
+    tensor_selections,
+)
+from mergekit_dpt.select import Selection
 from mergekit_dpt.taskvector.stores import Buffers
 
 ASYNC_NUMEL = 1 << 22  # tensors up to this size are double-buffered so writing overlaps computing
@@ -71,8 +82,8 @@ class MergePlan:
         forced = DTYPES[self.dtype]
         return forced if forced is not None and stored.is_floating_point else stored
 
-    def requests(self) -> list[Any]:
-        return self.spec.requests(self.params, self.inputs.num_tasks)
+    def request(self) -> Request:
+        return self.spec.request(self.params, self.inputs.num_tasks)
 
     def output_specs(self) -> list[TensorInfo]:
         return [TensorInfo(k, self.inputs.shape(k), self.output_dtype(k)) for k in self.inputs.output_keys()]
@@ -100,25 +111,33 @@ def _pass_bytes(inputs: InputSet) -> int:
 
 def compute_statistics(plan: MergePlan, progress: Progress | None = None) -> Statistics:
     """The whole-model statistics the method asks for (streaming passes; none for most methods)."""
-    requests = plan.requests()
-    topk = [r for r in requests if isinstance(r, TopK) and r.scope == "global"]
-    sums = [r for r in requests if isinstance(r, ModelSum)]
+    request = plan.request()
     stats = Statistics({}, {}, {})
     inputs = plan.inputs
-    if topk:
+    top_k = request.top_k
+    if top_k is not None and top_k.scope == "global":
         meter = _Meter(progress, "statistics", 2 * _pass_bytes(inputs), 2 * len(inputs.keys) * inputs.num_tasks)
-        stats.selections = global_selections(topk, inputs, plan.spec.prepare, plan.params, plan.seed, meter)
-    if sums:
+        stats.selections = {top_k.label: global_selections(top_k, inputs, plan.spec.prepare, plan.params,
+                                                           plan.seed, meter)}
+    if request.majority_sign:
         meter = _Meter(progress, "sums", _pass_bytes(inputs), len(inputs.keys))
         merger = TensorMerger(plan, stats)
-        totals = dict.fromkeys((r.label for r in sums), 0.0)
+        total = 0.0
         for key in inputs.keys:
-            ctx = merger.context(key)
-            for r in sums:
-                totals[r.label] += r.contribution(ctx)
+            total += merger.majority_contribution(key)
             meter(merger.bytes_of(key))
-        stats.sums = totals
+        stats.sums = {MAJORITY: total}
     return stats
+
+
+@dataclass
+class _Read:
+    """One tensor as the engine hands it to a method: flat, compute dtype, in reused buffers."""
+
+    base: torch.Tensor
+    deltas: list[torch.Tensor]  # masked, prepared, trimmed (when asked)
+    eligible: list[torch.Tensor | None]  # the DPT masks
+    selections: list[Selection] | None  # the top-K selection of each task, if asked for
 
 
 class TensorMerger:
@@ -127,8 +146,8 @@ class TensorMerger:
     def __init__(self, plan: MergePlan, stats: Statistics) -> None:
         self.plan = plan
         self.stats = stats
-        self._inline = [r for r in plan.requests() if isinstance(r, TopK) and r.scope == "tensor"]
-        self._cache: dict[str, dict[str, Any]] = stats.tensor_selections  # per-tensor selections (small)
+        self.request = plan.request()
+        self._cache: dict[str, list[Selection]] = stats.tensor_selections  # per-tensor selections (small)
         self._scratch = Buffers()
         self.nonfinite: dict[str, dict[str, Any]] = {}  # --allow-nonfinite: tensor -> counts and cause
 
@@ -136,8 +155,8 @@ class TensorMerger:
         inputs = self.plan.inputs
         return inputs.base_nbytes(key) + sum(inputs.task_nbytes(t, key) for t in range(inputs.num_tasks))
 
-    def context(self, key: str, slot: str = "0", fetched: Fetched | None = None) -> TensorContext:
-        """The method's view of tensor ``key``: base, prepared masked deltas, selections."""
+    def read(self, key: str, fetched: Fetched | None = None) -> _Read:
+        """theta_0 and every task's delta of ``key``: masked, prepared, and trimmed if the method asks."""
         plan, inputs = self.plan, self.plan.inputs
         base = inputs.read_base(key, fetched)
         masks = [inputs.read_mask(t, key) for t in range(inputs.num_tasks)]
@@ -148,34 +167,101 @@ class TensorMerger:
             if mask is not None:
                 delta.mul_(mask)
             if plan.spec.prepare is not None:
-                task = TaskTensor(key, t, inputs.shape(key), plan.seed, masks[t])
+                task = TaskTensor(key, t, inputs.shape(key), plan.seed, mask)
                 delta = plan.spec.prepare(delta, task, plan.params).reshape(-1)
             deltas.append(delta)
-        selections: dict[str, Any] = dict(self.stats.selections)
-        if self._inline:
-            if key not in self._cache:  # computed once, in the first pass that reaches this tensor
-                self._cache[key] = tensor_selections(self._inline, key, deltas, masks)
-            selections.update(self._cache[key])
-        return TensorContext(key, inputs.shape(key), base, deltas, plan.weights, plan.seed, masks, selections,
-                             self.stats.sums, self._scratch, lambda: inputs.buffer(f"out{slot}", key))
+        selections = self._selections(key, deltas, masks)
+        if selections is not None and self.request.trim:
+            for t, delta in enumerate(deltas):
+                for c, sl in enumerate(chunk_slices(delta.numel())):
+                    shrink_to_selection(selections[t], t, key, c, delta[sl])
+        return _Read(base, deltas, masks, selections)
+
+    def majority_contribution(self, key: str) -> float:
+        """This tensor's share of the TIES majority: sum over coordinates of sign(sum_t w_t trimmed_t)."""
+        read = self.read(key)
+        untrimmed = read.selections is not None and not self.request.trim
+        total = 0.0
+        for c, sl in enumerate(chunk_slices(read.base.numel())):
+            parts = []
+            for t, (delta, w) in enumerate(zip(read.deltas, self.plan.weights)):
+                part = delta[sl]
+                if untrimmed:
+                    part = part.clone()
+                    shrink_to_selection(read.selections[t], t, key, c, part)  # type: ignore[index]
+                parts.append(part if w == 1 else part * w)
+            total += float(steps.elect_sign(parts).sum())
+        return total
+
+    def _selections(self, key: str, deltas: list[torch.Tensor],
+                    masks: list[torch.Tensor | None]) -> list[Selection] | None:
+        top_k = self.request.top_k
+        if top_k is None:
+            return None
+        if top_k.scope == "global":
+            return self.stats.selections[top_k.label]
+        if key not in self._cache:  # computed once, in the first pass that reaches this tensor
+            self._cache[key] = tensor_selections(top_k, key, deltas, masks)
+        return self._cache[key]
+
+    def _masks(self, key: str, read: _Read, c: int, sl: slice) -> list[torch.Tensor]:
+        """The keep-masks of chunk ``c`` (valid until the next chunk)."""
+        out = []
+        for t, delta in enumerate(read.deltas):
+            eligible = read.eligible[t]
+            part = None if eligible is None else eligible[sl]
+            if read.selections is None:
+                out.append(part if part is not None else torch.ones(sl.stop - sl.start, dtype=torch.bool))
+            elif self.request.trim and not keeps_zeros(read.selections[t]):
+                out.append(delta[sl] != 0)  # a trimmed delta is non-zero exactly where it is kept
+            else:
+                out.append(selection_mask(read.selections[t], t, key, c, delta[sl], part, self._scratch))
+        return out
+
+    def _majority(self) -> float:
+        return self.stats.majority_sign() if self.request.majority_sign else 0.0
+
+    def _stats(self, key: str, read: _Read, c: int, sl: slice) -> TensorStats:
+        masks = self._masks(key, read, c, sl) if self.request.masks else ()
+        return TensorStats(key, self.plan.inputs.shape(key), masks, self._majority())
+
+    def _whole_stats(self, key: str, read: _Read) -> TensorStats:
+        shape = self.plan.inputs.shape(key)
+        masks: list[torch.Tensor] = []
+        if self.request.masks:
+            masks = [torch.empty(read.base.numel(), dtype=torch.bool) for _ in read.deltas]
+            for c, sl in enumerate(chunk_slices(read.base.numel())):
+                for whole, part in zip(masks, self._masks(key, read, c, sl)):
+                    whole[sl] = part
+        return TensorStats(key, shape, [m.view(shape) for m in masks], self._majority())
 
     def merge(self, key: str, slot: str = "0", fetched: Fetched | None = None) -> torch.Tensor:
         """theta_0 + combine(...) for one merged tensor, flat, in the output dtype.
 
         The result lives in the output buffers of ``slot`` (borrowed until that slot is used again).
         """
-        ctx = self.context(key, slot, fetched)
-        result = self.plan.spec.combine(ctx, self.plan.params)
-        if not isinstance(result, torch.Tensor) or result.numel() != ctx.numel:
-            raise ParameterError(f"method {self.plan.spec.name!r} returned a {type(result).__name__} "
-                                 f"{_shape_of(result)} for tensor {key!r} of shape {list(ctx.shape)}")
-        out = ctx.out
-        flat = result.reshape(-1)
-        if flat.data_ptr() != out.data_ptr() or flat.dtype != out.dtype:
-            out.copy_(flat)
-        out.add_(ctx.base)
-        self._check_finite(key, out, [ctx.base, *ctx.deltas], None)
+        inputs, spec = self.plan.inputs, self.plan.spec
+        read = self.read(key, fetched)
+        out = inputs.buffer(f"out{slot}", key)
+        if spec.elementwise:  # bounded temporaries: the method sees slices, the result is the same
+            for c, sl in enumerate(chunk_slices(out.numel())):
+                part = self._combine(key, read.base[sl], [d[sl] for d in read.deltas], self._stats(key, read, c, sl))
+                torch.add(part, read.base[sl], out=out[sl])
+        else:
+            shape = inputs.shape(key)
+            out.copy_(self._combine(key, read.base.view(shape), [d.view(shape) for d in read.deltas],
+                                    self._whole_stats(key, read)))
+            out.add_(read.base)
+        self._check_finite(key, out, [read.base, *read.deltas], None)
         return self._cast(key, out, slot)
+
+    def _combine(self, key: str, base: torch.Tensor, deltas: list[torch.Tensor], stats: TensorStats) -> torch.Tensor:
+        """The method's merged delta, checked and flat."""
+        result = self.plan.spec.combine(base, deltas, self.plan.weights, self.plan.params, stats)
+        if not isinstance(result, torch.Tensor) or result.numel() != base.numel():
+            raise ParameterError(f"method {self.plan.spec.name!r} returned a {type(result).__name__} "
+                                 f"{_shape_of(result)} for tensor {key!r} of shape {list(self.plan.inputs.shape(key))}")
+        return result.reshape(-1)
 
     def copy(self, key: str, slot: str = "0") -> torch.Tensor:
         """A tensor copied from the base, in the output dtype (borrowed like :meth:`merge`)."""

@@ -115,10 +115,6 @@ def _kind(hint: Any, per_task: bool) -> str:
     raise TypeError(f"unsupported parameter type {hint!r} (use float, int, bool, str or PerTask)")
 
 
-def known_names(cls: type) -> list[str]:
-    return [info.name for info in schema(cls)]
-
-
 def parse_params(cls: type[P], raw: Mapping[str, Any], num_tasks: int, method: str = "") -> P:
     """An instance of ``cls`` from user values (strings from the CLI, or Python values).
 

@@ -1,13 +1,20 @@
 """The one registry of merge methods, and the plugin entry-point group ``mergekit_dpt.methods``.
 
 A method is a :class:`MethodSpec`: a name, a typed parameter dataclass (:mod:`.params`), and small
-per-tensor functions composed by the engine:
+functions on plain tensors:
 
-* ``prepare(delta, task_tensor, params) -> delta`` (optional): one task's delta of one tensor, e.g.
-  DARE's random drop or T-Switch's binarisation; runs before any statistic sees the delta;
-* ``stats(params, num_tasks) -> [TopK | ModelSum, ...]`` (optional): the whole-model statistics the
-  engine computes in streaming passes and hands to ``combine`` (a global top-K threshold per task);
-* ``combine(ctx, params) -> merged task vector`` of one tensor (see :class:`.context.TensorContext`).
+* ``combine(base, deltas, weights, params, stats) -> merged delta`` of one tensor: ``base`` is
+  theta_0 (or None), ``deltas`` one task vector per task (already restricted to its DPT mask,
+  prepared, and trimmed to its top-K selection when the method asked for one), ``stats`` a
+  :class:`.context.TensorStats`. The engine adds theta_0, casts and writes the result;
+* ``stats(params, num_tasks) -> Request`` (optional): the whole-model statistics the engine
+  computes in streaming passes (a global top-K selection per task, the TIES majority sign);
+* ``prepare(delta, task, params) -> delta`` (optional): one task's delta of one tensor, e.g.
+  DARE's random drop or T-Switch's binarisation; runs before any statistic sees the delta.
+
+``elementwise=True`` promises that ``combine`` treats every coordinate on its own; the engine may
+then call it on flat slices of the tensors to bound its memory (a slice gives exactly the entries
+the whole tensor would). Otherwise ``combine`` gets whole tensors in the parameter's shape.
 
 Third-party packages add methods without touching this code::
 
@@ -31,17 +38,17 @@ import torch
 
 from mergekit_dpt.errors import ParameterError
 from mergekit_dpt.merge.params import schema
+from mergekit_dpt.merge.stats import NO_REQUEST, Request
 
 if TYPE_CHECKING:
-    from mergekit_dpt.merge.context import TaskTensor, TensorContext
-    from mergekit_dpt.merge.stats import StatRequest
+    from mergekit_dpt.merge.context import TaskTensor, TensorStats
 
 ENTRY_POINT_GROUP = "mergekit_dpt.methods"
 _NAME = re.compile(r"^[a-z][a-z0-9_]*$")
 
-Combine = Callable[["TensorContext", Any], torch.Tensor]
+Combine = Callable[[torch.Tensor | None, Sequence[torch.Tensor], tuple[float, ...], Any, "TensorStats"], torch.Tensor]
 Prepare = Callable[[torch.Tensor, "TaskTensor", Any], torch.Tensor]
-Stats = Callable[[Any, int], Sequence["StatRequest"]]
+Stats = Callable[[Any, int], "Request"]
 Validate = Callable[[Any, tuple[float, ...]], None]
 
 
@@ -61,10 +68,10 @@ class MethodSpec:
     validate: Validate | None = None  # cross-parameter checks, given the task weights
     requires_masks: Callable[[Any], bool] | None = None  # True: every task needs a --mask
     material_masks: Callable[[Any], bool] | None = None  # True: DPT materials bring their <task>.mask file
-    min_tasks: int = 1
+    elementwise: bool = False  # True: combine treats coordinates independently (the engine may slice)
 
-    def requests(self, params: Any, num_tasks: int) -> list[StatRequest]:
-        return list(self.stats(params, num_tasks)) if self.stats is not None else []
+    def request(self, params: Any, num_tasks: int) -> Request:
+        return self.stats(params, num_tasks) if self.stats is not None else NO_REQUEST
 
 
 def check_spec(spec: object, where: str = "") -> MethodSpec:

@@ -1,14 +1,14 @@
 """Whole-model statistics a method asks for, computed by the engine in streaming passes.
 
-Two kinds of request (a method's ``stats(params, num_tasks)`` returns a list of them):
+A method's ``stats(params, num_tasks)`` returns one :class:`Request`:
 
-* :class:`TopK`: one top-K% selection per task over the task's prepared, masked delta, either over
+* ``top_k``: one top-K% selection per task over the task's prepared, masked delta, either over
   the whole model (``scope="global"``: exact, through :func:`mergekit_dpt.select.select_scoped`, two
-  streaming passes for float32 whatever the number of tasks and requests) or per tensor (computed
-  in memory while merging). ``ctx.keep(label, task, chunk)`` then gives the keep-masks.
-* :class:`ModelSum`: a scalar summed over all merged tensors, from ``contribution(ctx)`` (e.g. the
-  TIES majority sign, sign(sum over coordinates of the elected signs)); one extra pass, run after the
-  selections are known.
+  streaming passes for float32 whatever the number of tasks) or per tensor (computed in memory
+  while merging). The engine then trims every delta to its selection before ``combine`` (``trim``)
+  and, if asked (``masks``), hands ``combine`` the keep-masks;
+* ``majority_sign``: the TIES global majority sign, sign(sum over coordinates of
+  sign(sum_t w_t trimmed tau_t)); one extra pass, run after the selections are known.
 
 Top-K counts are ``floor(d * K / 100)`` of the scope's d coordinates, in exact decimal arithmetic.
 A DPT mask restricts which coordinates may be selected; K still counts from the whole scope (the
@@ -25,27 +25,28 @@ from typing import TYPE_CHECKING, Any
 import torch
 
 from mergekit_dpt.merge.bracket import bracket_selection
-from mergekit_dpt.merge.context import TaskTensor, chunk_name, chunk_slices
+from mergekit_dpt.merge.context import TaskTensor
+from mergekit_dpt.merge.selection import chunk_name, chunk_slices
 from mergekit_dpt.select import MappingSource, Selection, TieRule, keep_count, select_scoped
 from mergekit_dpt.select.radix import scope_sizes
 from mergekit_dpt.taskvector.stores import Buffers
 
 if TYPE_CHECKING:
-    from mergekit_dpt.merge.context import TensorContext
     from mergekit_dpt.merge.reading import InputSet
 
 Progress = Callable[[int, int], None]  # (bytes read, task tensors read) since the last call
+MAJORITY = "majority"  # the name of the majority-sign sum in the output metadata
 
 
 @dataclass(frozen=True)
 class TopK:
-    """Per-task top-K% keep-masks (``percent`` per task) under tie rule ``rule``."""
+    """Per-task top-K% selections (``percent`` per task) under tie rule ``rule``."""
 
-    label: str
     percent: tuple[float, ...]
     rule: TieRule
     scope: str = "global"  # "global" (over the whole model) | "tensor" (each tensor on its own)
     min_keep: int = 0  # per-tensor scope: keep at least this many per tensor (mergekit keeps 1)
+    label: str = "trim"  # the selection's name in the output metadata
 
     def __post_init__(self) -> None:
         if self.scope not in ("global", "tensor"):
@@ -53,27 +54,29 @@ class TopK:
 
 
 @dataclass(frozen=True)
-class ModelSum:
-    """A model-wide scalar: the sum over merged tensors of ``contribution(ctx)``."""
+class Request:
+    """What a method asks the engine to compute before ``combine`` (see the module docstring)."""
 
-    label: str
-    contribution: Callable[[TensorContext], float]
+    top_k: TopK | None = None
+    trim: bool = True  # zero each delta outside its top-K selection before combine
+    masks: bool = False  # pass the keep-masks (or, without top_k, the DPT masks) as stats.masks
+    majority_sign: bool = False
 
 
-StatRequest = TopK | ModelSum
+NO_REQUEST = Request()
 
 
 @dataclass
 class Statistics:
     """What the engine computed: global selections (label -> one per task) and model sums.
 
-    ``tensor_selections`` caches per-tensor selections (tensor -> label -> one per task) computed
-    during the sums pass, so the merge pass does not compute them again.
+    ``tensor_selections`` caches per-tensor selections (tensor -> one per task) computed during the
+    sums pass, so the merge pass does not compute them again.
     """
 
     selections: dict[str, list[Selection]]
     sums: dict[str, float]
-    tensor_selections: dict[str, dict[str, list[Selection]]] = field(default_factory=dict)
+    tensor_selections: dict[str, list[Selection]] = field(default_factory=dict)
 
     def summary(self) -> dict[str, Any]:
         """Thresholds and counts per selection, for the output metadata."""
@@ -81,6 +84,10 @@ class Statistics:
         for label, per_task in self.selections.items():
             out[label] = [{"k": s.k, "kept": s.kept, "n": s.n, "threshold": s.threshold} for s in per_task]
         return {"selections": out, "sums": dict(self.sums)} if out or self.sums else {}
+
+    def majority_sign(self) -> float:
+        total = self.sums.get(MAJORITY, 0.0)
+        return 1.0 if total > 0 else (-1.0 if total < 0 else 0.0)
 
 
 def keep_all(rule: TieRule, n: int) -> Selection:
@@ -98,10 +105,9 @@ def _full(request: TopK, task: int) -> bool:
 
 
 def tensor_selections(
-    requests: Sequence[TopK], key: str, deltas: Sequence[torch.Tensor], eligible: Sequence[torch.Tensor | None]
-) -> dict[str, list[Selection]]:
-    """Per-tensor selections of ``requests`` for one tensor (all tasks, chunk-named)."""
-    out: dict[str, list[Selection]] = {}
+    request: TopK, key: str, deltas: Sequence[torch.Tensor], eligible: Sequence[torch.Tensor | None]
+) -> list[Selection]:
+    """The per-tensor selections of ``request`` for one tensor (one per task, chunk-named)."""
     numel = deltas[0].numel() if deltas else 0
     slices = chunk_slices(numel)
     tensors: dict[str, torch.Tensor] = {}
@@ -122,45 +128,37 @@ def tensor_selections(
     def fast(rule: TieRule, t: int, k: int) -> Selection | None:
         return bracket_selection(rule, deltas[t], k, sizes.get(t, 0), slices, names[t])
 
-    for rule in {r.rule for r in requests}:
-        group = [r for r in requests if r.rule is rule]
-        _select_group(group, len(deltas), numel, sizes, source, scope_of, elig, out, fast)
-    return out
+    return _select(request, len(deltas), numel, sizes, source, scope_of, elig, fast)
 
 
-def _select_group(
-    group: Sequence[TopK],
+def _select(
+    request: TopK,
     num_tasks: int,
     n_scope: int,
     sizes: Mapping[int, int],
     source: Any,
     scope_of: Mapping[str, int],
     eligible: Any,
-    out: dict[str, list[Selection]],
     fast: Callable[[TieRule, int, int], Selection | None] | None = None,
     sampler: Callable[[str, int], torch.Tensor | None] | None = None,
-) -> None:
-    """Selections for the requests of one rule (scope id of task t is t): ``fast`` first, else one
-    select_scoped call for the rest."""
-    rule = group[0].rule
+) -> list[Selection]:
+    """One selection per task (scope id of task t is t): ``fast`` first, else one select_scoped call."""
+    rule = request.rule
+    out = [keep_all(rule, sizes.get(t, 0)) for t in range(num_tasks)]
     wanted: list[tuple[int, int]] = []
-    slots: list[tuple[str, int]] = []
-    for request in group:
-        out[request.label] = [keep_all(rule, sizes.get(t, 0)) for t in range(num_tasks)]
-        for t in range(num_tasks):
-            if _full(request, t) and eligible is None:
-                continue
-            k = _count(n_scope, request.percent[t], sizes.get(t, 0), request.min_keep)
-            quick = fast(rule, t, k) if fast is not None else None
-            if quick is not None:
-                out[request.label][t] = quick
-                continue
+    for t in range(num_tasks):
+        if _full(request, t) and eligible is None:
+            continue
+        k = _count(n_scope, request.percent[t], sizes.get(t, 0), request.min_keep)
+        quick = fast(rule, t, k) if fast is not None else None
+        if quick is not None:
+            out[t] = quick
+        else:
             wanted.append((t, k))
-            slots.append((request.label, t))
-    if not wanted:
-        return
-    for (label, t), selection in zip(slots, select_scoped(source, wanted, rule, scope_of, eligible, sampler)):
-        out[label][t] = selection
+    if wanted:
+        for (t, _), selection in zip(wanted, select_scoped(source, wanted, rule, scope_of, eligible, sampler)):
+            out[t] = selection
+    return out
 
 
 SAMPLE_BLOCK = 256  # contiguous elements per sampled block
@@ -268,18 +266,14 @@ class TaskChunkSource:
 
 
 def global_selections(
-    requests: Sequence[TopK], inputs: InputSet, prepare: Any, params: Any, seed: int,
-    progress: Progress | None = None,
-) -> dict[str, list[Selection]]:
-    """Global-scope selections of ``requests`` in shared streaming passes (one call per tie rule)."""
-    out: dict[str, list[Selection]] = {}
+    request: TopK, inputs: InputSet, prepare: Any, params: Any, seed: int, progress: Progress | None = None,
+) -> list[Selection]:
+    """The global-scope selections of ``request`` (one per task) in shared streaming passes."""
     n_scope = sum(inputs.numel(k) for k in inputs.keys)
-    for rule in sorted({r.rule for r in requests}, key=lambda r: r.value):
-        group = [r for r in requests if r.rule is rule]
-        source = TaskChunkSource(inputs, prepare, params, seed, progress)
-        scope_of = {name: int(name.split("/", 1)[0]) for name in source.names()}
-        eligible = source.eligible if inputs.has_masks else None
-        sizes = scope_sizes(source, scope_of, eligible) if eligible is not None else {
-            t: n_scope for t in range(inputs.num_tasks)}
-        _select_group(group, inputs.num_tasks, n_scope, sizes, source, scope_of, eligible, out, sampler=source.sample)
-    return out
+    source = TaskChunkSource(inputs, prepare, params, seed, progress)
+    scope_of = {name: int(name.split("/", 1)[0]) for name in source.names()}
+    eligible = source.eligible if inputs.has_masks else None
+    sizes = scope_sizes(source, scope_of, eligible) if eligible is not None else {
+        t: n_scope for t in range(inputs.num_tasks)}
+    return _select(request, inputs.num_tasks, n_scope, sizes, source, scope_of, eligible, sampler=source.sample)
+

@@ -1,9 +1,10 @@
 """The building blocks merge methods are composed of: small pure functions over tensors.
 
-Each takes and returns plain tensors (one chunk of one parameter, or a whole small tensor), never
-modifies its arguments, and is tested on its own. TIES is ``trim -> elect_sign -> disjoint_merge``;
-DARE is ``random_keep -> drop_and_rescale`` before any combination; Localize-and-Stitch is a top-K
-mask then ``stitch``; the DPT paper's sparse merging is a top-K mask then ``masked_sum``.
+Each takes and returns plain tensors (one parameter, or any slice of one), never modifies its
+arguments unless given ``out``, and is tested on its own. TIES is ``trim -> elect_sign ->
+disjoint_merge``; DARE is ``random_keep -> drop_and_rescale`` before any combination;
+Localize-and-Stitch is a top-K mask then ``stitch``; the DPT paper's sparse merging is a top-K mask
+then ``masked_sum``; task arithmetic and its relatives are ``task_sum``.
 """
 
 from __future__ import annotations
@@ -23,6 +24,13 @@ def weighted_sum(deltas: Sequence[torch.Tensor], weights: Sequence[float]) -> to
     return total
 
 
+def task_sum(deltas: Sequence[torch.Tensor], weights: Sequence[float], lam: float = 1.0,
+             normalize: bool = False) -> torch.Tensor:
+    """lambda * sum_t w_t delta_t, divided by sum_t w_t with ``normalize`` (task arithmetic)."""
+    scale = lam / sum(weights) if normalize else lam
+    return weighted_sum(deltas, weights) * scale
+
+
 def trim(delta: torch.Tensor, keep: torch.Tensor) -> torch.Tensor:
     """``delta`` where ``keep`` is True, 0 elsewhere (the TIES trim, any top-K restriction)."""
     return torch.where(keep, delta, torch.zeros((), dtype=delta.dtype))
@@ -33,11 +41,15 @@ def random_keep(numel: int, drop_rate: float, generator: torch.Generator) -> tor
     return torch.rand(numel, generator=generator) >= drop_rate
 
 
-def drop_and_rescale(delta: torch.Tensor, keep: torch.Tensor, drop_rate: float, rescale: bool = True) -> torch.Tensor:
-    """DARE: keep the entries of ``keep``, divided by 1 - p when ``rescale`` (p = 1 keeps nothing)."""
-    kept = trim(delta, keep)
+def drop_and_rescale(delta: torch.Tensor, keep: torch.Tensor, drop_rate: float, rescale: bool = True,
+                     out: torch.Tensor | None = None) -> torch.Tensor:
+    """DARE: keep the entries of ``keep``, divided by 1 - p when ``rescale`` (p = 1 keeps nothing).
+
+    ``out`` may be ``delta`` itself (the drop in place).
+    """
+    kept = torch.where(keep, delta, torch.zeros((), dtype=delta.dtype), out=out)
     if rescale and drop_rate < 1:
-        kept = kept / (1.0 - drop_rate)
+        kept.div_(1.0 - drop_rate)
     return kept
 
 
@@ -165,6 +177,15 @@ def rank_window(values: torch.Tensor, drop_top: int, keep: int) -> torch.Tensor:
     positions = torch.arange(values.shape[-1]).expand_as(order)
     rank.scatter_(-1, order, positions)
     return (rank >= drop_top) & (rank < drop_top + keep)
+
+
+ROW_BLOCK = 1 << 18  # entries per block of rows: bounds the sort temporaries of per-row steps
+
+
+def row_blocks(rows: torch.Tensor) -> list[torch.Tensor]:
+    """``rows`` (2-D) in blocks of about ROW_BLOCK entries (views; per-row steps give the same result)."""
+    per_block = max(1, ROW_BLOCK // max(rows.shape[-1], 1))
+    return [rows[i : i + per_block] for i in range(0, rows.shape[0], per_block)]
 
 
 def della_probabilities(values: torch.Tensor, density: float, epsilon: float) -> torch.Tensor:

@@ -7,8 +7,21 @@ from typing import Any
 
 import torch
 
-from mergekit_dpt.io import save_file
 from mergekit_dpt.merge import merge
+from tests.helpers import perturb, write
+
+__all__ = [
+    "TAUS",
+    "THETA0",
+    "checkpoint_set",
+    "close",
+    "merged_w",
+    "perturb",
+    "random_model",
+    "same",
+    "vectors",
+    "write",
+]
 
 THETA0 = [1.0, -2.0, 0.5, 0.0, 3.0, -1.0]
 TAUS = [
@@ -30,11 +43,6 @@ def merged_w(method: str, taus: list[list[float]] | None = None, theta0: list[fl
     return merge(method, base, fts, **params)["w"].tolist()
 
 
-def write(path: Path, tensors: dict[str, torch.Tensor], metadata: dict[str, str] | None = None) -> Path:
-    save_file(tensors, path, metadata)
-    return path
-
-
 def random_model(seed: int, num_layers: int = 3, width: int = 16) -> dict[str, torch.Tensor]:
     gen = torch.Generator().manual_seed(seed)
     model = {"embed.weight": torch.randn(20, width, generator=gen)}
@@ -45,17 +53,20 @@ def random_model(seed: int, num_layers: int = 3, width: int = 16) -> dict[str, t
     return model
 
 
-def perturb(model: dict[str, torch.Tensor], seed: int, scale: float = 0.01) -> dict[str, torch.Tensor]:
-    gen = torch.Generator().manual_seed(seed)
-    return {k: v + scale * torch.randn(v.shape, generator=gen) if v.is_floating_point() else v.clone()
-            for k, v in model.items()}
-
-
 def checkpoint_set(folder: Path, seed: int = 0, **kwargs: Any) -> tuple[Path, Path, Path]:
     """base, plan and pred safetensors files of a small random model."""
     base = random_model(seed, **kwargs)
     return (write(folder / "base.safetensors", base), write(folder / "plan.safetensors", perturb(base, 1)),
             write(folder / "pred.safetensors", perturb(base, 2)))
+
+
+def same(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor], atol: float = 0.0) -> bool:
+    """The same keys and values (equal, or within ``atol`` absolutely)."""
+    if a.keys() != b.keys():
+        return False
+    if atol == 0:
+        return all(torch.equal(a[k], b[k]) for k in a)
+    return all(torch.allclose(a[k], b[k], atol=atol, rtol=0) for k in a)
 
 
 def close(a: list[float], b: list[float], atol: float = 1e-6) -> bool:

@@ -24,10 +24,8 @@ from mergekit_dpt.merge import MethodSpec, param
 class MaxParams:
     scale: float = param(1.0, "multiplies the result", low=0)
 
-def combine(ctx, p):
-    for sl in ctx.chunks():
-        ctx.out[sl] = torch.stack([d[sl] for d in ctx.deltas]).abs().amax(0) * p.scale
-    return ctx.out
+def combine(base, deltas, weights, p, stats):
+    return torch.stack(deltas).abs().amax(0) * p.scale
 
 import torch
 SPEC = MethodSpec(name="toy_max", summary="largest |tau|", reference="a test", params=MaxParams, combine=combine)
@@ -40,7 +38,7 @@ class _Params:
 
 
 def _spec(name: str) -> MethodSpec:
-    return MethodSpec(name, "s", "r", _Params, lambda ctx, p: ctx.deltas[0])
+    return MethodSpec(name, "s", "r", _Params, lambda base, deltas, weights, p, stats: deltas[0])
 
 
 def test_one_registry_refuses_duplicates() -> None:
@@ -119,3 +117,25 @@ def test_every_builtin_describes_its_parameters() -> None:
         assert spec.summary and spec.reference
         assert all(row["help"] for row in rows)
         parse_params(spec.params, {}, 2, spec.name)  # defaults are valid
+
+
+def test_a_whole_tensor_method_gets_shaped_tensors_and_the_top_k_masks(monkeypatch: pytest.MonkeyPatch) -> None:
+    from mergekit_dpt.merge import Request, TopK, selection, steps
+    from mergekit_dpt.select import TieRule
+
+    seen: list[tuple[int, ...]] = []
+
+    def masked(base, deltas, weights, p, stats):  # type: ignore[no-untyped-def]
+        seen.extend([tuple(base.shape), *(tuple(d.shape) for d in deltas), *(tuple(m.shape) for m in stats.masks)])
+        return steps.masked_sum(deltas, stats.masks, weights) * p.scale
+
+    spec = MethodSpec("masked_plugin", "s", "r", _Params, masked,
+                      stats=lambda p, n: Request(TopK((10.0,) * n, TieRule.EXACT_GE, label="localized"), masks=True))
+    base = {"w": torch.zeros(30, 20), "b": torch.zeros(7)}
+    gen = torch.Generator().manual_seed(0)
+    tuned = [{k: torch.randn(v.shape, generator=gen) for k, v in base.items()} for _ in range(2)]
+    monkeypatch.setattr(selection, "CHUNK", 64)  # several chunks: the masks are put together by the engine
+    ours = merge(spec, base, tuned).to_dict()
+    sparse = merge("sparse", base, tuned, k=10).to_dict()
+    assert all(torch.equal(ours[k], sparse[k]) for k in base)
+    assert set(seen) == {(30, 20), (7,)}

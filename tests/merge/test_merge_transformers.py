@@ -22,7 +22,7 @@ def test_llama_folder_round_trip(tmp_path: Path) -> None:
     with open_checkpoint(tmp_path / "base") as base:
         weights = {k: base.get_tensor(k) for k in base.keys()}
     for seed in (1, 2):
-        shutil.copytree(tmp_path / "base", tmp_path / f"ft{seed}")
+        shutil.copytree(tmp_path / "base", tmp_path / f"ft{seed}", ignore=shutil.ignore_patterns("*.safetensors"))
         gen = torch.Generator().manual_seed(seed)
         save_file({k: v + 0.01 * torch.randn(v.shape, generator=gen) for k, v in weights.items()},
                   tmp_path / f"ft{seed}" / "model.safetensors", {"format": "pt"})

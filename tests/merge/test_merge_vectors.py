@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from mergekit_dpt.merge import merge, steps
-from mergekit_dpt.merge.context import TaskTensor, TensorContext
+from mergekit_dpt.merge.context import TaskTensor, TensorStats
 from mergekit_dpt.merge.methods import dare, ties
 from mergekit_dpt.merge.methods.breadcrumbs import BreadcrumbsParams, breadcrumbs_prepare
 from mergekit_dpt.merge.methods.tswitch import TSwitchParams, tswitch_prepare
@@ -108,8 +108,7 @@ def _dropped() -> list[torch.Tensor]:
             for t, m in zip(TAUS, KEEP)]
 
 
-def _context(deltas: list[torch.Tensor]) -> TensorContext:
-    return TensorContext("w", (6,), torch.tensor(THETA0), [d.clone() for d in deltas], (1.0,) * len(deltas))
+STATS = TensorStats("w", (6,))  # no top-K, no majority sign: what a method gets when it asks for nothing
 
 
 def test_dare_drop_and_rescale_vector() -> None:
@@ -129,7 +128,8 @@ def test_dare_drop_and_rescale_vector() -> None:
 ])
 def test_dare_combinations(spec: object, raw: dict, expected: list[float]) -> None:
     params = parse_params(spec.params, raw, 3)  # type: ignore[attr-defined]
-    assert close(spec.combine(_context(_dropped()), params).tolist(), expected)  # type: ignore[attr-defined]
+    merged = spec.combine(torch.tensor(THETA0), _dropped(), (1.0,) * 3, params, STATS)  # type: ignore[attr-defined]
+    assert close(merged.tolist(), expected)
 
 
 def test_dare_theta_vectors() -> None:
@@ -199,10 +199,11 @@ def test_della_keep_probabilities() -> None:
     assert close(probs.tolist(), expected, atol=1e-6)
 
 
-def test_ties_core_is_the_composition_of_the_steps() -> None:
+def test_ties_is_the_composition_of_the_steps() -> None:
     deltas = [torch.tensor(t) for t in TAUS]
+    before = [d.clone() for d in deltas]
     sign = steps.elect_sign(deltas, 1.0)
     expected = steps.disjoint_merge(deltas, [1.0] * 3, sign, "mean")
-    core = ties.TiesCore(None, "positive", "mean")
-    ctx = _context(deltas)
-    assert torch.equal(ties.ties_merge_chunks(ctx, core, 1.0, ctx.out), expected)
+    params = parse_params(ties.TiesParams, {"zero_sign": "positive", "k": 100}, 3)
+    assert torch.equal(ties.ties_combine(None, deltas, (1.0,) * 3, params, STATS), expected)
+    assert all(torch.equal(a, b) for a, b in zip(before, deltas))  # a method leaves its inputs alone

@@ -8,13 +8,14 @@ largest of the rest; merge by task arithmetic. Ranks break ties by position. (me
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from fractions import Fraction
 
 import torch
 
 from mergekit_dpt.merge import steps
-from mergekit_dpt.merge.context import CHUNK, TaskTensor, TensorContext
+from mergekit_dpt.merge.context import TaskTensor, TensorStats
 from mergekit_dpt.merge.params import param, task_value
 from mergekit_dpt.merge.registry import MethodSpec
 
@@ -35,14 +36,6 @@ def floor_percent(n: int, percent: float) -> int:
     return int(n * Fraction(str(percent)) // 100)
 
 
-def row_blocks(values: torch.Tensor) -> list[torch.Tensor]:
-    """``values`` (flat) viewed as rows of its last dimension, in blocks of about CHUNK entries."""
-    row = values.shape[-1]
-    rows = values.reshape(-1, row)
-    per_block = max(1, CHUNK // max(row, 1))
-    return [rows[i : i + per_block] for i in range(0, rows.shape[0], per_block)]
-
-
 def breadcrumbs_prepare(delta: torch.Tensor, task: TaskTensor, p: BreadcrumbsParams) -> torch.Tensor:
     if len(task.shape) == 0 or delta.numel() == 0:
         return delta
@@ -50,15 +43,14 @@ def breadcrumbs_prepare(delta: torch.Tensor, task: TaskTensor, p: BreadcrumbsPar
     drop_top = floor_percent(row, task_value(p.gamma, task.task))
     keep = floor_percent(row, task_value(p.k, task.task))
     shaped = delta.view(-1, row)
-    for block in row_blocks(shaped):
+    for block in steps.row_blocks(shaped):
         block.copy_(steps.trim(block, steps.rank_window(block, drop_top, keep)))
     return delta
 
 
-def breadcrumbs_combine(ctx: TensorContext, p: BreadcrumbsParams) -> torch.Tensor:
-    for sl in ctx.chunks():
-        ctx.out[sl] = steps.weighted_sum([d[sl] for d in ctx.deltas], ctx.weights) * p.lam
-    return ctx.out
+def breadcrumbs_combine(base: torch.Tensor | None, deltas: Sequence[torch.Tensor], weights: tuple[float, ...],
+                        p: BreadcrumbsParams, stats: TensorStats) -> torch.Tensor:
+    return steps.task_sum(deltas, weights, p.lam)
 
 
 BREADCRUMBS = MethodSpec(
@@ -68,6 +60,7 @@ BREADCRUMBS = MethodSpec(
     params=BreadcrumbsParams,
     combine=breadcrumbs_combine,
     prepare=breadcrumbs_prepare,
+    elementwise=True,
 )
 
 SPECS = (BREADCRUMBS,)

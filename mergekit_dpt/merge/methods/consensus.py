@@ -16,13 +16,11 @@ from dataclasses import dataclass
 import torch
 
 from mergekit_dpt.merge import steps
-from mergekit_dpt.merge.context import TensorContext
-from mergekit_dpt.merge.methods.ties import TRIM, TiesCore, ties_requests, zero_sign_value
+from mergekit_dpt.merge.context import TensorStats
 from mergekit_dpt.merge.params import param, task_value
 from mergekit_dpt.merge.registry import MethodSpec
-from mergekit_dpt.merge.stats import StatRequest
-
-_TIES = TiesCore(TRIM, "global_majority", "sum")  # tall_masks' use_ties: TIES, K = 20, dis-sum
+from mergekit_dpt.merge.stats import NO_REQUEST, Request, TopK
+from mergekit_dpt.select import TieRule
 
 
 @dataclass(frozen=True)
@@ -38,25 +36,25 @@ class ConsensusParams:
         "from 0.1..1.0 on validation data)", name="lambda")
 
 
-def consensus_stats(p: ConsensusParams, num_tasks: int) -> Sequence[StatRequest]:
+def consensus_stats(p: ConsensusParams, num_tasks: int) -> Request:
     if p.multitask != "ties":
-        return []
-    return ties_requests((20.0,) * num_tasks, "ties_reference", "global", 0, _TIES)
+        return NO_REQUEST
+    # tall_masks' use_ties: TIES with K = 20 over the whole model, the majority sign, dis-sum
+    trim = TopK((20.0,) * num_tasks, TieRule.TIES_REFERENCE, "global")
+    return Request(trim, trim=False, masks=True, majority_sign=True)  # the TALL masks need the untrimmed deltas
 
 
-def consensus_combine(ctx: TensorContext, p: ConsensusParams) -> torch.Tensor:
-    lambdas = [task_value(p.tall_lambda, t) for t in range(ctx.num_tasks)]
-    zero = zero_sign_value(ctx, _TIES) if p.multitask == "ties" else 0.0
-    for c, sl in enumerate(ctx.chunks()):
-        weighted = [d[sl] * w for d, w in zip(ctx.deltas, ctx.weights)]
-        if p.multitask == "ties":
-            trimmed = [ctx.trim_(TRIM, t, c).mul_(w) for t, w in enumerate(ctx.weights)]
-            multi = steps.disjoint_merge(trimmed, ctx.weights, steps.elect_sign(trimmed, zero), "sum")
-        else:
-            multi = steps.weighted_sum(weighted, [1.0] * len(weighted))
-        keep = steps.consensus_mask(steps.tall_masks(weighted, multi, lambdas), p.k)
-        ctx.out[sl] = steps.trim(multi, keep) * p.lam
-    return ctx.out
+def consensus_combine(base: torch.Tensor | None, deltas: Sequence[torch.Tensor], weights: tuple[float, ...],
+                      p: ConsensusParams, stats: TensorStats) -> torch.Tensor:
+    weighted = [d * w for d, w in zip(deltas, weights)]
+    if p.multitask == "ties":
+        trimmed = [steps.trim(d, m) * w for d, m, w in zip(deltas, stats.masks, weights)]
+        multi = steps.disjoint_merge(trimmed, weights, steps.elect_sign(trimmed, stats.majority_sign), "sum")
+    else:
+        multi = steps.weighted_sum(weighted, [1.0] * len(weighted))
+    lambdas = [task_value(p.tall_lambda, t) for t in range(len(deltas))]
+    keep = steps.consensus_mask(steps.tall_masks(weighted, multi, lambdas), p.k)
+    return steps.trim(multi, keep) * p.lam
 
 
 CONSENSUS = MethodSpec(
@@ -67,6 +65,7 @@ CONSENSUS = MethodSpec(
     params=ConsensusParams,
     combine=consensus_combine,
     stats=consensus_stats,
+    elementwise=True,
 )
 
 SPECS = (CONSENSUS,)

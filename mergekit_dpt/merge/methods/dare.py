@@ -18,12 +18,12 @@ from dataclasses import dataclass
 import torch
 
 from mergekit_dpt.merge import steps
-from mergekit_dpt.merge.context import TaskTensor, TensorContext
-from mergekit_dpt.merge.methods.linear import _check_weight_sum
-from mergekit_dpt.merge.methods.ties import RULES, TRIM, TiesCore, k_param, ties_merge_chunks, ties_requests
-from mergekit_dpt.merge.params import PerTask, param, per_task, task_value
+from mergekit_dpt.merge.context import TaskTensor, TensorStats
+from mergekit_dpt.merge.methods.linear import check_weight_sum
+from mergekit_dpt.merge.methods.ties import RULES, elect_and_merge, k_param, trim_request, zero_sign
+from mergekit_dpt.merge.params import PerTask, param, task_value
 from mergekit_dpt.merge.registry import MethodSpec
-from mergekit_dpt.merge.stats import StatRequest
+from mergekit_dpt.merge.stats import Request
 
 REFERENCE = "Yu et al., 'Language Models are Super Mario' (DARE), ICML 2024 (arXiv 2311.03099); yule-BUAA/MergeLM."
 RESCALES = ("inverse", "l1", "none")
@@ -42,12 +42,10 @@ def rescale_param() -> str:
 
 
 def dare_drop(delta: torch.Tensor, task: TaskTensor, drop_rate: float, rescale: str) -> torch.Tensor:
-    """One task's delta of one tensor, dropped and rescaled in place (chunk by chunk draws)."""
-    generator = task.generator("dare")
+    """One task's delta of one tensor, dropped and rescaled in place (one draw per element)."""
     before = float(delta.abs().sum(dtype=torch.float64)) if rescale == "l1" else 0.0
-    for sl in task.chunks():
-        keep = steps.random_keep(sl.stop - sl.start, drop_rate, generator)
-        delta[sl] = steps.drop_and_rescale(delta[sl], keep, drop_rate, rescale == "inverse")
+    keep = steps.random_keep(delta.numel(), drop_rate, task.generator("dare"))
+    steps.drop_and_rescale(delta, keep.view(delta.shape), drop_rate, rescale == "inverse", out=delta)
     if rescale == "l1":
         after = float(delta.abs().sum(dtype=torch.float64))
         delta.mul_(steps.l1_rescale_factor(before, after))
@@ -93,30 +91,25 @@ def dare_prepare(delta: torch.Tensor, task: TaskTensor, p: DareParams) -> torch.
     return dare_drop(delta, task, task_value(p.p, task.task), p.rescale)
 
 
-def dare_linear_combine(ctx: TensorContext, p: DareLinearParams) -> torch.Tensor:
-    scale = 1.0 / sum(ctx.weights) if p.normalize else 1.0
-    for sl in ctx.chunks():
-        ctx.out[sl] = steps.weighted_sum([d[sl] for d in ctx.deltas], ctx.weights) * scale
-    return ctx.out
+def dare_linear_combine(base: torch.Tensor | None, deltas: Sequence[torch.Tensor], weights: tuple[float, ...],
+                        p: DareLinearParams, stats: TensorStats) -> torch.Tensor:
+    return steps.task_sum(deltas, weights, 1.0, p.normalize)
 
 
-def dare_ta_combine(ctx: TensorContext, p: DareTaskArithmeticParams) -> torch.Tensor:
-    scale = p.lam / sum(ctx.weights) if p.normalize else p.lam
-    for sl in ctx.chunks():
-        ctx.out[sl] = steps.weighted_sum([d[sl] for d in ctx.deltas], ctx.weights) * scale
-    return ctx.out
+def dare_ta_combine(base: torch.Tensor | None, deltas: Sequence[torch.Tensor], weights: tuple[float, ...],
+                    p: DareTaskArithmeticParams, stats: TensorStats) -> torch.Tensor:
+    return steps.task_sum(deltas, weights, p.lam, p.normalize)
 
 
-def _ties_core(p: DareTiesParams) -> TiesCore:
-    return TiesCore(TRIM if p.trim else None, p.zero_sign, p.disjoint)
+def dare_ties_stats(p: DareTiesParams, num_tasks: int) -> Request:
+    trim = trim_request(p.k, p.rule, p.scope, 0, num_tasks) if p.trim else None
+    return Request(trim, majority_sign=p.zero_sign == "global_majority")
 
 
-def dare_ties_stats(p: DareTiesParams, num_tasks: int) -> Sequence[StatRequest]:
-    return ties_requests(per_task(p.k, num_tasks), p.rule, p.scope, 0, _ties_core(p))
-
-
-def dare_ties_combine(ctx: TensorContext, p: DareTiesParams) -> torch.Tensor:
-    return ties_merge_chunks(ctx, _ties_core(p), p.lam, ctx.out)
+def dare_ties_combine(base: torch.Tensor | None, deltas: Sequence[torch.Tensor], weights: tuple[float, ...],
+                      p: DareTiesParams, stats: TensorStats) -> torch.Tensor:
+    """The deltas arrive dropped and rescaled (``prepare``), then trimmed (``trim=true``): TIES from there."""
+    return elect_and_merge(deltas, weights, zero_sign(p.zero_sign, stats), p.disjoint) * p.lam
 
 
 DARE_LINEAR = MethodSpec(
@@ -127,7 +120,8 @@ DARE_LINEAR = MethodSpec(
     combine=dare_linear_combine,
     prepare=dare_prepare,
     uses_seed=True,
-    validate=lambda p, w: _check_weight_sum(p.normalize, w),
+    elementwise=True,
+    validate=lambda p, w: check_weight_sum(p.normalize, w),
 )
 DARE_TASK_ARITHMETIC = MethodSpec(
     name="dare_task_arithmetic",
@@ -137,7 +131,8 @@ DARE_TASK_ARITHMETIC = MethodSpec(
     combine=dare_ta_combine,
     prepare=dare_prepare,
     uses_seed=True,
-    validate=lambda p, w: _check_weight_sum(p.normalize, w),
+    elementwise=True,
+    validate=lambda p, w: check_weight_sum(p.normalize, w),
 )
 DARE_TIES = MethodSpec(
     name="dare_ties",
@@ -148,6 +143,7 @@ DARE_TIES = MethodSpec(
     prepare=dare_prepare,
     stats=dare_ties_stats,
     uses_seed=True,
+    elementwise=True,
 )
 
 SPECS = (DARE_LINEAR, DARE_TASK_ARITHMETIC, DARE_TIES)

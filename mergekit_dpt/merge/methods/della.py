@@ -9,15 +9,15 @@ counts as +), average the agreeing entries weighted by w_t, and scale by lambda.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
 
 from mergekit_dpt.errors import ParameterError
 from mergekit_dpt.merge import steps
-from mergekit_dpt.merge.context import TaskTensor, TensorContext
-from mergekit_dpt.merge.methods.breadcrumbs import row_blocks
-from mergekit_dpt.merge.methods.ties import TiesCore, ties_merge_chunks
+from mergekit_dpt.merge.context import TaskTensor, TensorStats
+from mergekit_dpt.merge.methods.ties import elect_and_merge
 from mergekit_dpt.merge.params import PerTask, param, task_value
 from mergekit_dpt.merge.registry import MethodSpec
 
@@ -46,20 +46,23 @@ def _tuple(value: PerTask) -> tuple[float, ...]:
 
 
 def della_prepare(delta: torch.Tensor, task: TaskTensor, p: DellaParams) -> torch.Tensor:
+    """MagPrune in place: per row, keep entry r with probability p_r (one draw per element), divide by p_r."""
     if len(task.shape) == 0 or delta.numel() == 0:
         return delta
     density, epsilon = task_value(p.density, task.task), task_value(p.epsilon, task.task)
-    generator = task.generator("della")
-    for block in row_blocks(delta.view(-1, task.shape[-1])):
+    rows = delta.view(-1, task.shape[-1])
+    draws = torch.rand(rows.shape, generator=task.generator("della"), dtype=delta.dtype)
+    for block, uniform in zip(steps.row_blocks(rows), steps.row_blocks(draws)):
         probs = steps.della_probabilities(block, density, epsilon)
-        keep = torch.rand(block.shape, generator=generator, dtype=probs.dtype) < probs
         kept = block / probs if p.rescale else block
-        block.copy_(steps.trim(kept, keep))
+        block.copy_(steps.trim(kept, uniform < probs))
     return delta
 
 
-def della_combine(ctx: TensorContext, p: DellaParams) -> torch.Tensor:
-    return ties_merge_chunks(ctx, TiesCore(None, "positive", "mean"), p.lam, ctx.out)
+def della_combine(base: torch.Tensor | None, deltas: Sequence[torch.Tensor], weights: tuple[float, ...],
+                  p: DellaParams, stats: TensorStats) -> torch.Tensor:
+    """Sign election (a zero sum counts as +) and the weighted mean of the agreeing pruned entries."""
+    return elect_and_merge(deltas, weights, 1.0, "mean") * p.lam
 
 
 DELLA = MethodSpec(
@@ -70,6 +73,7 @@ DELLA = MethodSpec(
     combine=della_combine,
     prepare=della_prepare,
     uses_seed=True,
+    elementwise=True,
 )
 
 SPECS = (DELLA,)

@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
 
 from mergekit_dpt.errors import ParameterError
 from mergekit_dpt.merge import steps
-from mergekit_dpt.merge.context import TensorContext
+from mergekit_dpt.merge.context import TensorStats
 from mergekit_dpt.merge.params import param
 from mergekit_dpt.merge.registry import MethodSpec
 
@@ -18,22 +19,24 @@ class LinearParams:
     normalize: bool = param(True, "divide by the sum of the weights, i.e. a weighted average (mergekit default)")
 
 
-def _check_weight_sum(normalize: bool, weights: tuple[float, ...]) -> None:
+def check_weight_sum(normalize: bool, weights: tuple[float, ...]) -> None:
+    """Refuse ``normalize`` with weights that sum to 0."""
     if normalize and abs(sum(weights)) < 1e-12:
         raise ParameterError(f"the weights {list(weights)} sum to 0; give other weights or normalize=false")
 
 
-def linear_combine(ctx: TensorContext, p: LinearParams) -> torch.Tensor:
+def linear_combine(base: torch.Tensor | None, deltas: Sequence[torch.Tensor], weights: tuple[float, ...],
+                   p: LinearParams, stats: TensorStats) -> torch.Tensor:
     """sum_t w_t theta_t (/ sum_t w_t), written as a change of the base: the result minus theta_0."""
-    total = sum(ctx.weights)
-    for sl in ctx.chunks():
-        merged = steps.weighted_sum([d[sl] for d in ctx.deltas], ctx.weights)
-        if p.normalize:
-            merged = merged / total
-        elif total != 1:
-            merged = merged + (total - 1) * ctx.base[sl]  # sum_t w_t theta_t - theta_0
-        ctx.out[sl] = merged
-    return ctx.out
+    total = sum(weights)
+    merged = steps.weighted_sum(deltas, weights)
+    if p.normalize:
+        return merged / total
+    if total == 1:
+        return merged
+    if base is None:
+        raise ParameterError("linear with normalize=false and weights not summing to 1 needs the base")
+    return merged + (total - 1) * base  # sum_t w_t theta_t - theta_0
 
 
 LINEAR = MethodSpec(
@@ -43,7 +46,8 @@ LINEAR = MethodSpec(
     params=LinearParams,
     combine=linear_combine,
     needs_base=False,
-    validate=lambda p, w: _check_weight_sum(p.normalize, w),
+    validate=lambda p, w: check_weight_sum(p.normalize, w),
+    elementwise=True,
 )
 
 
@@ -54,11 +58,9 @@ class TaskArithmeticParams:
     normalize: bool = param(False, "divide the weighted sum by the sum of the weights (mergekit option)")
 
 
-def task_arithmetic_combine(ctx: TensorContext, p: TaskArithmeticParams) -> torch.Tensor:
-    scale = p.lam / sum(ctx.weights) if p.normalize else p.lam
-    for sl in ctx.chunks():
-        ctx.out[sl] = steps.weighted_sum([d[sl] for d in ctx.deltas], ctx.weights) * scale
-    return ctx.out
+def task_arithmetic_combine(base: torch.Tensor | None, deltas: Sequence[torch.Tensor], weights: tuple[float, ...],
+                            p: TaskArithmeticParams, stats: TensorStats) -> torch.Tensor:
+    return steps.task_sum(deltas, weights, p.lam, p.normalize)
 
 
 TASK_ARITHMETIC = MethodSpec(
@@ -67,7 +69,8 @@ TASK_ARITHMETIC = MethodSpec(
     reference="Ilharco et al., 'Editing models with task arithmetic', ICLR 2023; mlfoundations/task_vectors.",
     params=TaskArithmeticParams,
     combine=task_arithmetic_combine,
-    validate=lambda p, w: _check_weight_sum(p.normalize, w),
+    validate=lambda p, w: check_weight_sum(p.normalize, w),
+    elementwise=True,
 )
 
 SPECS = (LINEAR, TASK_ARITHMETIC)

@@ -21,13 +21,12 @@ from dataclasses import dataclass
 
 import torch
 
-from mergekit_dpt.errors import ParameterError
 from mergekit_dpt.merge import steps
-from mergekit_dpt.merge.context import TensorContext
+from mergekit_dpt.merge.context import TensorStats
 from mergekit_dpt.merge.methods.ties import RULES, k_param
 from mergekit_dpt.merge.params import param, per_task
 from mergekit_dpt.merge.registry import MethodSpec
-from mergekit_dpt.merge.stats import StatRequest, TopK
+from mergekit_dpt.merge.stats import Request, TopK
 from mergekit_dpt.select import TieRule
 
 LOCALIZED = "localized"
@@ -46,44 +45,26 @@ class SparseParams:
                            "written beside it; ignore: only --mask", choices=("auto", "ignore"))
 
 
-def _claimed_combine(ctx: TensorContext, label: str | None, overlap: str, scale: float) -> torch.Tensor:
-    """scale * sum_t w_t M_t tau_t (/ claim counts for ``mean``); M_t is the top-K ``label`` or the DPT mask."""
-    exact = label is None or (overlap == "mean" and ctx.exact_masks_needed(label))
-    for c, sl in enumerate(ctx.chunks()):
-        if exact:
-            masks = [_claims(ctx, label, t, c, sl) for t in range(ctx.num_tasks)]
-            combine = steps.stitch if overlap == "mean" else steps.masked_sum
-            merged = combine([d[sl] for d in ctx.deltas], masks, ctx.weights)
-            ctx.out[sl] = merged if scale == 1 else merged * scale
-            continue
-        kept = [ctx.trim_(label, t, c) for t in range(ctx.num_tasks)]  # type: ignore[arg-type]
-        out = ctx.out[sl]
-        torch.mul(kept[0], ctx.weights[0] * scale, out=out)
-        for values, w in zip(kept[1:], ctx.weights[1:]):
-            out.add_(values, alpha=w * scale)
-        if overlap == "mean":  # kept entries are non-zero here, so |sign| counts the claims
-            count = ctx.scratch.get("count", sl.stop - sl.start, out.dtype).zero_()
-            for values in kept:
-                count.add_(values.sign().abs_())
-            out.div_(count.clamp_(min=1))
-    return ctx.out
+def claimed_sum(deltas: Sequence[torch.Tensor], masks: Sequence[torch.Tensor], weights: Sequence[float],
+                lam: float, overlap: str) -> torch.Tensor:
+    """lambda sum_t w_t M_t tau_t, the deltas already restricted to M_t by the engine (its top-K trim).
+
+    ``mean`` divides a coordinate by the number of tasks claiming it (``masks``, the M_t).
+    """
+    scaled = [w * lam for w in weights]
+    if overlap == "sum":
+        return steps.weighted_sum(deltas, scaled)  # = steps.masked_sum(deltas, masks, scaled)
+    return steps.stitch(deltas, masks, scaled)
 
 
-def _claims(ctx: TensorContext, label: str | None, t: int, c: int, sl: slice) -> torch.Tensor:
-    if label is not None:
-        return ctx.keep(label, t, c).clone()
-    mask = ctx.eligible_chunk(t, sl)
-    if mask is None:
-        raise ParameterError("localize_stitch with localize=mask needs a --mask for every task")
-    return mask
+def sparse_stats(p: SparseParams, num_tasks: int) -> Request:
+    top_k = TopK(per_task(p.k, num_tasks), TieRule.parse(p.rule), p.scope, label=LOCALIZED)
+    return Request(top_k, masks=p.overlap == "mean")
 
 
-def sparse_stats(p: SparseParams, num_tasks: int) -> Sequence[StatRequest]:
-    return [TopK(LOCALIZED, per_task(p.k, num_tasks), TieRule.parse(p.rule), p.scope)]
-
-
-def sparse_combine(ctx: TensorContext, p: SparseParams) -> torch.Tensor:
-    return _claimed_combine(ctx, LOCALIZED, p.overlap, p.lam)
+def sparse_combine(base: torch.Tensor | None, deltas: Sequence[torch.Tensor], weights: tuple[float, ...],
+                   p: SparseParams, stats: TensorStats) -> torch.Tensor:
+    return claimed_sum(deltas, stats.masks, weights, p.lam, p.overlap)
 
 
 SPARSE = MethodSpec(
@@ -95,6 +76,7 @@ SPARSE = MethodSpec(
     combine=sparse_combine,
     stats=sparse_stats,
     material_masks=lambda p: p.dpt_masks == "auto",
+    elementwise=True,
 )
 
 
@@ -108,14 +90,15 @@ class LocalizeStitchParams:
     lam: float = param(1.0, "scaling of the stitched vector (the reference has none: 1)", name="lambda")
 
 
-def localize_stats(p: LocalizeStitchParams, num_tasks: int) -> Sequence[StatRequest]:
+def localize_stats(p: LocalizeStitchParams, num_tasks: int) -> Request:
     if p.localize == "mask":
-        return []
-    return [TopK(LOCALIZED, per_task(p.k, num_tasks), TieRule.parse(p.rule), "global")]
+        return Request(masks=True)  # M_t = the task's --mask
+    return Request(TopK(per_task(p.k, num_tasks), TieRule.parse(p.rule), "global", label=LOCALIZED), masks=True)
 
 
-def localize_combine(ctx: TensorContext, p: LocalizeStitchParams) -> torch.Tensor:
-    return _claimed_combine(ctx, LOCALIZED if p.localize == "dataless" else None, "mean", p.lam)
+def localize_combine(base: torch.Tensor | None, deltas: Sequence[torch.Tensor], weights: tuple[float, ...],
+                     p: LocalizeStitchParams, stats: TensorStats) -> torch.Tensor:
+    return claimed_sum(deltas, stats.masks, weights, p.lam, "mean")
 
 
 LOCALIZE_STITCH = MethodSpec(
@@ -126,6 +109,7 @@ LOCALIZE_STITCH = MethodSpec(
     combine=localize_combine,
     stats=localize_stats,
     requires_masks=lambda p: p.localize == "mask",
+    elementwise=True,
 )
 
 SPECS = (SPARSE, LOCALIZE_STITCH)

@@ -19,15 +19,13 @@ from dataclasses import dataclass
 import torch
 
 from mergekit_dpt.merge import steps
-from mergekit_dpt.merge.context import TensorContext
+from mergekit_dpt.merge.context import TensorStats
 from mergekit_dpt.merge.params import PerTask, param, per_task
 from mergekit_dpt.merge.registry import MethodSpec
-from mergekit_dpt.merge.stats import ModelSum, StatRequest, TopK
+from mergekit_dpt.merge.stats import Request, TopK
 from mergekit_dpt.select import TieRule
 
 RULES = tuple(r.value for r in TieRule)
-TRIM = "trim"
-MAJORITY = "majority"
 
 
 def k_param(default: float, help: str) -> PerTask:
@@ -50,76 +48,36 @@ class TiesParams:
     min_keep: int = param(0, "per-tensor scope: keep at least this many entries per tensor (mergekit: 1)", low=0)
 
 
-@dataclass(frozen=True)
-class TiesCore:
-    """The parts of TIES other methods reuse (DARE-TIES, DELLA, consensus)."""
-
-    trim: str | None  # label of the TopK statistic to trim with, or None
-    zero_sign: str
-    disjoint: str
-
-
-def ties_requests(k: tuple[float, ...], rule: str, scope: str, min_keep: int, core: TiesCore) -> list[StatRequest]:
-    """TopK for the trim (unless K = 100 everywhere) plus the majority sign when it is needed."""
-    requests: list[StatRequest] = []
-    tie_rule = TieRule.parse(rule)
-    if core.trim is not None and not (all(v == 100 for v in k) and tie_rule is not TieRule.STRICT_GT):
-        requests.append(TopK(core.trim, k, tie_rule, scope, min_keep))
-    if core.zero_sign == "global_majority":
-        requests.append(ModelSum(MAJORITY, lambda ctx: majority_contribution(ctx, core)))
-    return requests
+def trim_request(k: PerTask, rule: str, scope: str, min_keep: int, num_tasks: int) -> TopK | None:
+    """The TIES trim: top-K% of each task vector (None when K = 100 keeps everything)."""
+    percent, tie_rule = per_task(k, num_tasks), TieRule.parse(rule)
+    if all(v == 100 for v in percent) and tie_rule is not TieRule.STRICT_GT:
+        return None
+    return TopK(percent, tie_rule, scope, min_keep)
 
 
-def weighted_chunk(ctx: TensorContext, core: TiesCore, c: int, sl: slice) -> list[torch.Tensor]:
-    """w_t * trim(tau_t) of chunk ``c`` for every task, computed in place in ``ctx.deltas``.
-
-    Call it once per chunk: it overwrites that chunk of the deltas.
-    """
-    trimmed = core.trim is not None and core.trim in ctx.selections
-    out = []
-    for t, w in enumerate(ctx.weights):
-        part = ctx.trim_(core.trim, t, c) if trimmed else ctx.deltas[t][sl]  # type: ignore[arg-type]
-        out.append(part if w == 1 else part.mul_(w))
-    return out
+def zero_sign(choice: str, stats: TensorStats) -> float:
+    """The sign a zero elected sum takes: + (PEFT, mergekit) or the global majority sign (TIES)."""
+    return 1.0 if choice == "positive" else stats.majority_sign
 
 
-def majority_contribution(ctx: TensorContext, core: TiesCore) -> float:
-    """This tensor's share of sum_p sign(sum_t w_t trimmed_t,p)."""
-    total = 0.0
-    for c, sl in enumerate(ctx.chunks()):
-        total += float(steps.elect_sign(weighted_chunk(ctx, core, c, sl)).sum())
-    return total
+def elect_and_merge(deltas: Sequence[torch.Tensor], weights: Sequence[float], zero: float,
+                    disjoint: str) -> torch.Tensor:
+    """Elect the sign of sum_t w_t tau_t, then merge the agreeing entries (TIES steps 2 and 3)."""
+    weighted = [d if w == 1 else d * w for d, w in zip(deltas, weights)]
+    sign = steps.elect_sign(weighted, zero)
+    return steps.disjoint_merge(weighted, weights, sign, disjoint)
 
 
-def zero_sign_value(ctx: TensorContext, core: TiesCore) -> float:
-    if core.zero_sign == "positive":
-        return 1.0
-    majority = ctx.statistic(MAJORITY)
-    return 1.0 if majority > 0 else (-1.0 if majority < 0 else 0.0)
+def ties_stats(p: TiesParams, num_tasks: int) -> Request:
+    return Request(trim_request(p.k, p.rule, p.scope, p.min_keep, num_tasks),
+                   majority_sign=p.zero_sign == "global_majority")
 
 
-def ties_merge_chunks(ctx: TensorContext, core: TiesCore, scale: float, out: torch.Tensor) -> torch.Tensor:
-    """out = scale * disjoint_merge(elect(w_t trim(tau_t))) chunk by chunk."""
-    zero = zero_sign_value(ctx, core)
-    for c, sl in enumerate(ctx.chunks()):
-        weighted = weighted_chunk(ctx, core, c, sl)
-        sign = steps.elect_sign(weighted, zero, out=ctx.scratch.get("sign", sl.stop - sl.start, ctx.base.dtype))
-        merged = steps.disjoint_merge(weighted, ctx.weights, sign, core.disjoint, out=out[sl])
-        if scale != 1:
-            merged.mul_(scale)
-    return out
-
-
-def _core(p: TiesParams) -> TiesCore:
-    return TiesCore(TRIM, p.zero_sign, p.disjoint)
-
-
-def ties_stats(p: TiesParams, num_tasks: int) -> Sequence[StatRequest]:
-    return ties_requests(per_task(p.k, num_tasks), p.rule, p.scope, p.min_keep, _core(p))
-
-
-def ties_combine(ctx: TensorContext, p: TiesParams) -> torch.Tensor:
-    return ties_merge_chunks(ctx, _core(p), p.lam, ctx.out)
+def ties_combine(base: torch.Tensor | None, deltas: Sequence[torch.Tensor], weights: tuple[float, ...],
+                 p: TiesParams, stats: TensorStats) -> torch.Tensor:
+    """The deltas arrive trimmed to their top-K% (step 1, the engine's selection)."""
+    return elect_and_merge(deltas, weights, zero_sign(p.zero_sign, stats), p.disjoint) * p.lam
 
 
 TIES = MethodSpec(
@@ -129,6 +87,7 @@ TIES = MethodSpec(
     params=TiesParams,
     combine=ties_combine,
     stats=ties_stats,
+    elementwise=True,
 )
 
 SPECS = (TIES,)

@@ -11,13 +11,14 @@ theta_0 + lambda sum_t w_t alpha_t B_t; Auto-Switch's per-query weights are weig
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from fractions import Fraction
 
 import torch
 
 from mergekit_dpt.merge import steps
-from mergekit_dpt.merge.context import TaskTensor, TensorContext
+from mergekit_dpt.merge.context import TaskTensor, TensorStats
 from mergekit_dpt.merge.params import param, task_value
 from mergekit_dpt.merge.registry import MethodSpec
 from mergekit_dpt.select import MappingSource, TieRule, select_scoped
@@ -32,16 +33,22 @@ class TSwitchParams:
     lam: float = param(1.0, "scaling coefficient lambda of the summed switched vectors", name="lambda")
 
 
-def switch_keep_masks(delta: torch.Tensor, drop_ratio: float, slices: list[slice]) -> list[torch.Tensor]:
-    """Per chunk, the entries T-Switch keeps (top (1 - r) of the positives and of the negatives)."""
+BLOCK = 1 << 18  # entries per block: bounds the selector's temporaries; fixes the order the scale is summed in
+
+
+def switch_keep_masks(delta: torch.Tensor, drop_ratio: float, blocks: list[slice]) -> list[torch.Tensor]:
+    """Per block, the entries T-Switch keeps (top (1 - r) of the positives and of the negatives).
+
+    One exact selection over the whole tensor (``exact_ge``: no tie quotas), so the blocks change nothing.
+    """
     tensors: dict[str, torch.Tensor] = {}
     eligible: dict[str, torch.Tensor] = {}
     scope_of: dict[str, int] = {}
-    for c, sl in enumerate(slices):
-        chunk = delta[sl]
-        for group, mask in ((0, chunk > 0), (1, chunk < 0)):
+    for c, sl in enumerate(blocks):
+        part = delta[sl]
+        for group, mask in ((0, part > 0), (1, part < 0)):
             name = f"{group}/{c}"
-            tensors[name], eligible[name], scope_of[name] = chunk, mask, group
+            tensors[name], eligible[name], scope_of[name] = part, mask, group
     source = MappingSource(tensors)
     sizes = scope_sizes(source, scope_of, eligible)
     keep = 1 - Fraction(str(drop_ratio))
@@ -52,17 +59,16 @@ def switch_keep_masks(delta: torch.Tensor, drop_ratio: float, slices: list[slice
         requests.append((group, count if count > 0 else size))  # too few entries: keep the whole group
     positive, negative = select_scoped(source, requests, TieRule.EXACT_GE, scope_of, eligible)
     return [positive.mask(f"0/{c}", delta[sl], eligible[f"0/{c}"]) | negative.mask(f"1/{c}", delta[sl],
-            eligible[f"1/{c}"]) for c, sl in enumerate(slices)]
+            eligible[f"1/{c}"]) for c, sl in enumerate(blocks)]
 
 
 def tswitch_prepare(delta: torch.Tensor, task: TaskTensor, p: TSwitchParams) -> torch.Tensor:
     """Replace one task's delta of one tensor by its switched form alpha * B, in place."""
     if len(task.shape) == 0:
         return delta
-    slices = task.chunks()
-    masks = switch_keep_masks(delta, task_value(p.drop_ratio, task.task), slices)
+    blocks = [slice(i, min(i + BLOCK, delta.numel())) for i in range(0, delta.numel(), BLOCK)]
     squares, nnz = 0.0, 0
-    for sl, keep in zip(slices, masks):
+    for sl, keep in zip(blocks, switch_keep_masks(delta, task_value(p.drop_ratio, task.task), blocks)):
         kept = steps.trim(delta[sl], keep)
         squares += float(kept.double().square().sum())
         nnz += int(torch.count_nonzero(kept))
@@ -71,10 +77,9 @@ def tswitch_prepare(delta: torch.Tensor, task: TaskTensor, p: TSwitchParams) -> 
     return delta.mul_(alpha)
 
 
-def tswitch_combine(ctx: TensorContext, p: TSwitchParams) -> torch.Tensor:
-    for sl in ctx.chunks():
-        ctx.out[sl] = steps.weighted_sum([d[sl] for d in ctx.deltas], ctx.weights) * p.lam
-    return ctx.out
+def tswitch_combine(base: torch.Tensor | None, deltas: Sequence[torch.Tensor], weights: tuple[float, ...],
+                    p: TSwitchParams, stats: TensorStats) -> torch.Tensor:
+    return steps.task_sum(deltas, weights, p.lam)
 
 
 TSWITCH = MethodSpec(
@@ -85,6 +90,7 @@ TSWITCH = MethodSpec(
     params=TSwitchParams,
     combine=tswitch_combine,
     prepare=tswitch_prepare,
+    elementwise=True,
 )
 
 SPECS = (TSWITCH,)
