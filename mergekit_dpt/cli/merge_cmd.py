@@ -172,7 +172,7 @@ def _run(job: dict[str, Any], task_vectors: bool, include: str | None, exclude: 
                        masks=job["masks"], seed=job["seed"], dtype=job["dtype"], task_vectors=task_vectors,
                        allow_missing=allow_missing, include=include, exclude=exclude,
                        allow_nonfinite=job["allow_nonfinite"], **job["params"])
-    with _progress(quiet or as_json) as progress:
+    with result, _progress(quiet or as_json) as progress:
         summary = result.save(job["output"], max_shard_size=job["max_shard_size"], progress=progress,
                               overwrite=job["overwrite"])
     if as_json:

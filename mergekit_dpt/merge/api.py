@@ -164,6 +164,16 @@ class MergeResult(Mapping[str, torch.Tensor]):
     def inputs(self) -> InputSet:
         return self.plan.inputs
 
+    def close(self) -> None:
+        """Close the input files (the result can no longer be read or saved)."""
+        self.inputs.close()
+
+    def __enter__(self) -> MergeResult:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
     def statistics(self, progress: Progress | None = None) -> Statistics:
         """The whole-model statistics (computed on first use, in streaming passes)."""
         if self._stats is None:
@@ -310,5 +320,5 @@ def write_merge(
     **options: Any,
 ) -> MergeSummary:
     """:func:`merge` then :meth:`MergeResult.save` to ``output`` (same options and parameters)."""
-    return merge(method, base, inputs, **options).save(output, max_shard_size=max_shard_size, progress=progress,
-                                                       overwrite=overwrite)
+    with merge(method, base, inputs, **options) as result:
+        return result.save(output, max_shard_size=max_shard_size, progress=progress, overwrite=overwrite)

@@ -193,6 +193,14 @@ class InputSet:
         flat = self.buffers.get(buffer, self.numel(key), dtype)
         return self.base.get_tensor(key, out=flat).reshape(-1)
 
+    def close(self) -> None:
+        """Close every file the inputs hold open (base, task checkpoints, mask files). Safe to call twice."""
+        stores = [self.base, *(t.reader for t in self.tasks), *(t.mask.store for t in self.tasks if t.mask)]
+        for store in stores:
+            close = getattr(store, "close", None)
+            if callable(close):
+                close()
+
     def files(self) -> list[Path]:
         paths = list(getattr(self.base, "files", []) or [])
         for t in self.tasks:

@@ -273,3 +273,19 @@ def test_unknown_method_and_parameters_fail_before_any_file_is_opened(tmp_path: 
         merge("sparse", missing, [missing], k=0)
     with pytest.raises(ParameterError, match="weights"):
         merge("ties", missing, [missing, missing], weights="1")
+
+
+def test_a_merge_result_closes_its_files(tmp_path: Path) -> None:
+    import os
+
+    from tests.merge.mergehelpers import checkpoint_set
+
+    base, plan, pred = checkpoint_set(tmp_path)
+    before = len(os.listdir("/proc/self/fd"))
+    results = [merge("task_arithmetic", base, [plan, pred]) for _ in range(5)]
+    assert len(os.listdir("/proc/self/fd")) > before  # each result holds its three files open
+    for result in results:
+        with result:
+            result["head.weight"]
+    assert len(os.listdir("/proc/self/fd")) == before
+    results[0].close()  # twice is fine
