@@ -58,7 +58,8 @@ def _progress(quiet: bool) -> Iterator[Callable[[Any], None] | None]:
               help="Output: a .safetensors file, or a folder (HF layout, sharded, with the base's config files).")
 @click.option("--recipe", type=click.Path(dir_okay=False), help="A TOML recipe, or a mergekit-style YAML config.")
 @click.option("--k", "k", metavar="PERCENT",
-              help="Mask ratio K of top-K methods, in (0, 100] (or one per input), or 'auto' (see --score).")
+              help="Mask ratio K of top-K methods, in (0, 100]; per input by task name (plan=1,pred=10); or "
+                   "'auto' (see --score).")
 @click.option("--k-candidates", metavar="K1,K2,...", help="Candidates of --k auto.  [default: 1,2,5,10,20,40]")
 @click.option("--score", "score", metavar="MODULE:FUNCTION|motion",
               help="--k auto: a callable(state_dict) -> float (lower is better), or 'motion' for the bundled "
@@ -125,6 +126,7 @@ def merge(inputs: tuple[str, ...], method: str | None, base: str | None, output:
                "seed": seed or 0, "dtype": dtype or "same", "max_shard_size": max_shard_size}
     if not job["output"]:
         raise click.UsageError("give the output path with -o/--output")
+    job["params"] = _per_input(job["params"], job["method"], job["names"], job["inputs"])
     auto = job["params"].get("k") == "auto"
     if auto and score is None:
         raise click.UsageError("--k auto needs --score MODULE:FUNCTION (or --score motion)")
@@ -139,6 +141,40 @@ def merge(inputs: tuple[str, ...], method: str | None, base: str | None, output:
     job["overwrite"] = overwrite  # never from a recipe: a shared recipe must not replace a user's files
     _run(job, task_vectors or job.pop("task_vectors", False), include or job.pop("include", None),
          exclude or job.pop("exclude", None), allow_missing or job.pop("allow_missing", False), quiet, as_json)
+
+
+def _per_input(params: dict[str, Any], method: Any, names: list[str] | None, inputs: list[str]) -> dict[str, Any]:
+    """Per-input values of per-task parameters are written by task name: ``--k plan=1,pred=10``.
+
+    They are turned into one value per input, in input order; a bare list (``--k 1,10``) is refused,
+    since in ``analyze`` the same spelling means several K levels.
+    """
+    from mergekit_dpt.errors import split_items
+    from mergekit_dpt.merge.params import schema
+    from mergekit_dpt.merge.registry import get_method
+    from mergekit_dpt.taskvector.loading import default_names
+
+    per_task = {info.name for info in schema(get_method(method).params) if info.per_task}
+    tasks = list(names) if names else default_names([str(i) for i in inputs])
+    out = dict(params)
+    for key, value in params.items():
+        if key not in per_task or not isinstance(value, str) or value == "auto":
+            continue
+        items = split_items(value, f"the value of {key}")
+        if all("=" not in item for item in items):
+            if len(items) > 1:
+                example = ",".join(f"{t}={v}" for t, v in zip(tasks, items))
+                raise click.BadParameter(f"one {key} per input is written by task name, e.g. {example} "
+                                         f"(tasks: {', '.join(tasks)})", param_hint=key)
+            continue
+        given = _pairs(tuple(items), key, "TASK=VALUE pairs")
+        unknown, missing = sorted(set(given) - set(tasks)), [t for t in tasks if t not in given]
+        if unknown or missing:
+            raise click.BadParameter(f"{key} must give every task a value, by name: tasks are {', '.join(tasks)}"
+                                     + (f"; unknown: {', '.join(unknown)}" if unknown else "")
+                                     + (f"; missing: {', '.join(missing)}" if missing else ""), param_hint=key)
+        out[key] = ",".join(given[t] for t in tasks)
+    return out
 
 
 def _from_recipe(path: str, raw: dict[str, Any], output: str | None, dtype: str | None, seed: int | None,

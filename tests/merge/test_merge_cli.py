@@ -122,3 +122,18 @@ def test_help_lists_the_options() -> None:
     for option in ("--method", "--k", "--lambda", "--weights", "--recipe", "--mask", "--dtype", "--max-shard-size",
                    "--include", "--exclude", "--allow-missing", "--json", "--quiet", "--seed"):
         assert option in text
+
+
+def test_per_input_values_are_written_by_task_name(files: tuple[Path, Path, Path], tmp_path: Path) -> None:
+    base, plan, pred = files
+    out = tmp_path / "m.safetensors"
+    summary = json.loads(run("merge", "-m", "sparse", "--k", "pred=10,plan=1", "--json", "--base", base, plan, pred,
+                             "-o", out))
+    assert summary["parameters"]["k"] == [1.0, 10.0]  # input order, whatever the order written
+    expected = merge("sparse", base, [plan, pred], k=(1, 10)).to_dict()
+    with open_checkpoint(out) as ckpt:
+        assert all(torch.equal(ckpt.get_tensor(k), expected[k]) for k in expected)
+    for bad, said in (("1,10", "by task name, e.g. plan=1,pred=10"), ("plan=1,prd=10", "unknown: prd; missing: pred")):
+        result = CliRunner().invoke(main, ["merge", "-m", "sparse", "--k", bad, "--base", str(base), str(plan),
+                                           str(pred), "-o", str(out)])
+        assert result.exit_code == 2 and said in result.output, result.output
