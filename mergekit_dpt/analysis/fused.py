@@ -20,10 +20,18 @@ import numpy as np
 import torch
 
 from mergekit_dpt.analysis.overlap import Progress, _Counts, _Work
-from mergekit_dpt.select import TensorSource, TieRule, keep_count
-from mergekit_dpt.select.keys import key_bits, magnitude_keys
-from mergekit_dpt.select.radix import RADIX_BITS, locate_rank, top_histograms
-from mergekit_dpt.select.rules import requested_rank
+from mergekit_dpt.select import (
+    RADIX_BITS,
+    BucketRank,
+    TensorSource,
+    TieRule,
+    bucket_rank,
+    key_bits,
+    key_to_float,
+    magnitude_keys,
+    resolve_bucket,
+    top_histograms,
+)
 
 BUCKET_LIMIT = 1 << 23  # total threshold-bucket population above which the three-pass path is used
 
@@ -34,7 +42,7 @@ class _Plan:
 
     luts: dict[int, torch.Tensor]  # scope -> uint8 code table (2 * certain level + uncertain bit)
     buckets: dict[int, list[int | None]]  # scope -> per K: threshold bucket, or None (keep all / none)
-    ranks: dict[int, list[tuple[int, int, int]]]  # scope -> per K: (k, keys above the bucket, rank in bucket)
+    ranks: dict[int, list[BucketRank]]  # scope -> per K: where its threshold lies
     keep_all: dict[int, list[bool]]
 
 
@@ -59,30 +67,28 @@ def plan_task(hists: Mapping[int, torch.Tensor], sizes: Mapping[int, int], perce
     """
     luts: dict[int, torch.Tensor] = {}
     buckets: dict[int, list[int | None]] = {}
-    ranks: dict[int, list[tuple[int, int, int]]] = {}
+    ranks: dict[int, list[BucketRank]] = {}
     keep_all: dict[int, list[bool]] = {}
     population = 0
     for scope, counts in hists.items():
         codes = torch.zeros(1 << RADIX_BITS, dtype=torch.int16)
         buckets[scope], ranks[scope], keep_all[scope] = [], [], []
         for percent in percents:
-            k = keep_count(sizes[scope], percent)
-            rank = requested_rank(k, sizes[scope], rule)
-            everything = rank is None and rule is TieRule.TIES_REFERENCE and k >= sizes[scope] > 0
-            keep_all[scope].append(everything)
-            if everything and not zeros_active:
+            at = bucket_rank(counts, sizes[scope], percent, rule)
+            keep_all[scope].append(at.keep_all)
+            if at.keep_all and not zeros_active:
                 return None
-            if rank is None:
+            bucket = at.bucket
+            if bucket is None:
                 buckets[scope].append(None)
-                ranks[scope].append((k, 0, 0))
-                codes += 2 if everything else 0
+                ranks[scope].append(at)
+                codes += 2 if at.keep_all else 0
                 continue
-            bucket, above, within = locate_rank(counts, rank)
             if bucket == 0 and not zeros_active:
                 return None
             population += int(counts[bucket])
             buckets[scope].append(bucket)
-            ranks[scope].append((k, above, within))
+            ranks[scope].append(at)
             codes[bucket + 1 :] += 2  # certainly in this K's mask
             codes[bucket] |= 1  # in its threshold bucket: decided later
         luts[scope] = codes.to(torch.uint8)
@@ -199,8 +205,6 @@ def _resolve(counts: _Counts, aside: _Aside, plans: Sequence[_Plan], names: Sequ
              scope_of: Mapping[str, int], percents: Sequence[float], kdtype: torch.dtype,
              rule: TieRule) -> list[dict[int, list[float | None]]]:
     """Exact thresholds from the set-aside coordinates; fold them into level histograms."""
-    from mergekit_dpt.select.keys import key_to_float
-
     num_tasks, num_k = len(plans), len(percents)
     shift = key_bits(kdtype) - RADIX_BITS
     scopes = [scope_of[names[i]] for i in aside.tensor]
@@ -226,21 +230,12 @@ def _resolve(counts: _Counts, aside: _Aside, plans: Sequence[_Plan], names: Sequ
 
 
 def _decide(aside: _Aside, chunks: Sequence[int], task: int, bucket: int, shift: int,
-            rank: tuple[int, int, int], rule: TieRule, levels: list[torch.Tensor]) -> int:
+            at: BucketRank, rule: TieRule, levels: list[torch.Tensor]) -> int:
     """The exact threshold key of one (task, K); adds 1 to ``levels`` of every member it keeps."""
-    k, above, within = rank
     members = [(c, torch.nonzero((aside.keys[c][task] >> shift) == bucket).reshape(-1)) for c in chunks]
-    pool = torch.cat([aside.keys[c][task][m] for c, m in members])
-    key = int(torch.topk(pool, within).values[-1])
-    greater_in_bucket = int((pool > key).sum())
-    ties_left = k - above - greater_in_bucket
-    for c, m in members:  # chunks are in tensor order and positions ascend: ties go by position
-        member_keys = aside.keys[c][task][m]
-        keep = member_keys >= key if rule in (TieRule.EXACT_GE, TieRule.TIES_REFERENCE) else member_keys > key
-        if rule is TieRule.EXACT_COUNT and ties_left > 0:
-            ties = torch.nonzero(member_keys == key).reshape(-1)[:ties_left]
-            keep[ties] = True
-            ties_left -= ties.numel()
+    # chunks are in tensor order and positions ascend: ties go by position
+    key, kept = resolve_bucket([aside.keys[c][task][m] for c, m in members], at, rule)
+    for (c, m), keep in zip(members, kept):
         levels[c][m[keep]] += 1
     return key
 

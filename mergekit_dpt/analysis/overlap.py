@@ -21,8 +21,17 @@ import torch
 from mergekit_dpt.analysis.report import GroupCounts, KResult, PairCounts
 from mergekit_dpt.buffers import Buffers
 from mergekit_dpt.errors import ParameterError
-from mergekit_dpt.select import MappingSource, Selection, TensorSource, TieRule, keep_count, select_ranks, select_scoped
-from mergekit_dpt.select.keys import key_dtype, magnitude_keys
+from mergekit_dpt.select import (
+    MappingSource,
+    Selection,
+    TensorSource,
+    TieRule,
+    keep_count,
+    key_dtype,
+    magnitude_keys,
+    select_ranks,
+    select_scoped,
+)
 
 SCOPES = ("global", "group", "tensor")
 _MAX_JOINT_BINS = 1 << 20

@@ -10,8 +10,7 @@ from __future__ import annotations
 
 import torch
 
-from mergekit_dpt.select import Selection, TieRule
-from mergekit_dpt.select.keys import magnitude_keys
+from mergekit_dpt.select import Selection, TieRule, magnitude_keys
 from mergekit_dpt.taskvector.stores import Buffers
 
 CHUNK = 1 << 18  # elements per chunk: bounds the engine's temporaries; never changes a result

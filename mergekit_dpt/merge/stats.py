@@ -24,11 +24,17 @@ from typing import TYPE_CHECKING, Any
 
 import torch
 
-from mergekit_dpt.merge.bracket import bracket_selection
 from mergekit_dpt.merge.context import TaskTensor
 from mergekit_dpt.merge.selection import chunk_name, chunk_slices
-from mergekit_dpt.select import MappingSource, Selection, TieRule, keep_count, select_scoped
-from mergekit_dpt.select.radix import scope_sizes
+from mergekit_dpt.select import (
+    MappingSource,
+    Selection,
+    TieRule,
+    bracket_selection,
+    keep_count,
+    scope_sizes,
+    select_scoped,
+)
 from mergekit_dpt.taskvector.stores import Buffers
 
 if TYPE_CHECKING:

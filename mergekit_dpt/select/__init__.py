@@ -1,10 +1,18 @@
 """Exact top-K% selection over many tensors (used by analysis, merge methods and DPT).
 
 See :mod:`mergekit_dpt.select.rules` for the count and tie semantics and
-:mod:`mergekit_dpt.select.radix` for the streamed algorithm.
+:mod:`mergekit_dpt.select.radix` for the streamed algorithm. Every top-K algorithm of the package
+lives here, behind these names: the streamed radix selection (``select_*``), the one-pass bracket
+for tensors in memory (``bracket_selection``), the hinted gather over a fixed scope
+(``TopKAllocator``) and the bucket primitives of fused two-pass consumers (``bucket_rank``,
+``resolve_bucket``). Other packages import only from ``mergekit_dpt.select``.
 """
 
-from mergekit_dpt.select.radix import RankAnswer, RankQuery, find_ranks
+from mergekit_dpt.select.buckets import BucketRank, bucket_rank, resolve_bucket
+from mergekit_dpt.select.gather import Allocation, EligiblePool, TopKAllocator
+from mergekit_dpt.select.inmemory import bracket_selection
+from mergekit_dpt.select.keys import key_bits, key_dtype, key_to_float, magnitude_keys
+from mergekit_dpt.select.radix import RADIX_BITS, RankAnswer, RankQuery, find_ranks, scope_sizes, top_histograms
 from mergekit_dpt.select.rules import TieRule, check_percent, keep_count
 from mergekit_dpt.select.selection import (
     Selection,
@@ -17,6 +25,10 @@ from mergekit_dpt.select.selection import (
 from mergekit_dpt.select.source import MappingSource, SubsetSource, TensorSource, as_source
 
 __all__ = [
+    "RADIX_BITS",
+    "Allocation",
+    "BucketRank",
+    "EligiblePool",
     "MappingSource",
     "RankAnswer",
     "RankQuery",
@@ -24,13 +36,23 @@ __all__ = [
     "SubsetSource",
     "TensorSource",
     "TieRule",
+    "TopKAllocator",
     "as_source",
+    "bracket_selection",
+    "bucket_rank",
     "check_percent",
     "find_ranks",
     "keep_count",
+    "key_bits",
+    "key_dtype",
+    "key_to_float",
+    "magnitude_keys",
     "masks_of",
+    "resolve_bucket",
+    "scope_sizes",
     "select_ranks",
     "select_scoped",
     "select_topk",
+    "top_histograms",
     "topk_mask",
 ]

@@ -8,9 +8,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from mergekit_dpt.merge import steps
-from mergekit_dpt.merge.bracket import MIN_NUMEL, bracket_selection
 from mergekit_dpt.merge.selection import chunk_name, chunk_slices, selection_mask, shrink_to_selection
-from mergekit_dpt.select import MappingSource, TieRule, keep_count, select_scoped
+from mergekit_dpt.select import MappingSource, TieRule, bracket_selection, keep_count, select_scoped
+from mergekit_dpt.select.inmemory import MIN_NUMEL
 
 values = st.lists(st.sampled_from([-1.0, -0.5, -0.25, 0.0, 0.25, 0.5, 1.0, 2.0]), min_size=1, max_size=12)
 

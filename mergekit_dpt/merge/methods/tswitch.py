@@ -21,8 +21,7 @@ from mergekit_dpt.merge import steps
 from mergekit_dpt.merge.context import TaskTensor, TensorStats
 from mergekit_dpt.merge.params import param, task_value
 from mergekit_dpt.merge.registry import MethodSpec
-from mergekit_dpt.select import MappingSource, TieRule, select_scoped
-from mergekit_dpt.select.radix import scope_sizes
+from mergekit_dpt.select import MappingSource, TieRule, scope_sizes, select_scoped
 
 
 @dataclass(frozen=True)

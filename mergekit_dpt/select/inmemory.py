@@ -1,12 +1,13 @@
 """Exact per-tensor top-K selection for tensors already in memory, in one pass of float operations.
 
-The radix selector of :mod:`mergekit_dpt.select` needs a 65536-bin histogram of every coordinate
+The radix selector of :mod:`mergekit_dpt.select.radix` needs a 65536-bin histogram of every coordinate
 (about 2 ns per entry on CPU), which dominates per-tensor trims such as mergekit-style TIES. When the
 tensor is in memory, a random sample of its magnitudes brackets the k-th largest: one pass then
 counts the entries above the bracket and gathers the few inside it (``hardshrink`` differences,
 float operations only), and a sort of the bracket gives the exact threshold. When the bracket misses
 (an unlucky sample, or a threshold at 0) the caller falls back to the radix selector, so the
 result is always the exact :class:`~mergekit_dpt.select.Selection` that ``select_scoped`` returns.
+Used by the merge engine for per-tensor trims (public as ``mergekit_dpt.select.bracket_selection``).
 """
 
 from __future__ import annotations
@@ -17,10 +18,9 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
-from mergekit_dpt.select import Selection, TieRule
 from mergekit_dpt.select.keys import key_dtype, magnitude_keys
-from mergekit_dpt.select.rules import requested_rank
-from mergekit_dpt.select.selection import selection_from_answer
+from mergekit_dpt.select.rules import TieRule, requested_rank
+from mergekit_dpt.select.selection import Selection, selection_from_answer
 
 SAMPLE = 1 << 14  # sampled magnitudes per tensor
 MIN_NUMEL = 1 << 16  # below this the radix selector's passes are cheap enough

@@ -1,0 +1,208 @@
+"""Hinted gather top-k: the exact top-k coordinates of a fixed scope by |grad| among eligible ones.
+
+Used by DPT for its per-step allocation (``mergekit_dpt.dpt.topk`` re-exports it).
+
+The answer is that of :func:`mergekit_dpt.select.select_topk` with ``TieRule.EXACT_COUNT``: exactly k
+coordinates, every eligible one strictly above the k-th largest magnitude, then those equal to it in
+position order (the order of ``names``, then the flat row-major index). A missing gradient counts as
+zeros. Magnitudes are compared through the selector's integer keys, so NaN sorts above +Inf.
+
+Speed. A DPT step asks for a small k (the budget spread over the growth steps) out of millions of
+coordinates, and the k-th largest magnitude moves little from one step to the next. The allocator
+keeps a *hint* per request stream: a magnitude somewhat below the last threshold. One pass gathers the
+eligible coordinates whose magnitude is at least the hint (compare + nonzero, no histogram, no mask
+pass). Should the gather grow past its limit, it is pruned to its k largest (and ties) and the hint
+raised to the k-th largest for the remaining tensors: nothing pruned can be in the answer, since k
+gathered coordinates beat it. When at least k were gathered, every coordinate above the threshold is
+among them and the answer follows exactly from the gathered keys. When the hint was too high (fewer
+than k), the gather is retried once with a much lower hint, then the streamed radix selection of
+:mod:`mergekit_dpt.select` answers. The hint changes the speed only, never the result;
+``tests/dpt/test_topk.py`` checks every path against ``select_topk``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Protocol
+
+import torch
+
+from mergekit_dpt.select.keys import key_dtype, key_to_float, magnitude_keys
+from mergekit_dpt.select.selection import select_topk
+from mergekit_dpt.select.source import MappingSource
+
+GATHER_FACTOR = 16  # a gather holding more than this many times k candidates ...
+GATHER_MIN = 1 << 16  # ... (or this many, whichever is larger) is pruned to its top k
+HINT_RANK = 8  # the next hint is the magnitude of the (8k)-th largest gathered candidate
+HINT_BACKOFF = 0.8  # or, when fewer were gathered, the hint used times this
+RADIX_BACKOFF = 0.8  # after a radix selection, the next hint is its threshold times this
+RETRY_FACTOR = 1.0 / 16  # a gather with too few candidates is retried once with the hint times this
+
+
+class EligiblePool(Protocol):
+    """Which coordinates a request may choose."""
+
+    def full(self, name: str) -> torch.Tensor:
+        """The bool mask of eligible coordinates of tensor ``name`` (its shape)."""
+        ...
+
+    def at(self, name: str, index: torch.Tensor) -> torch.Tensor:
+        """Eligibility at the flat indices ``index`` of tensor ``name``."""
+        ...
+
+
+@dataclass(frozen=True)
+class Allocation:
+    """The chosen coordinates: sorted flat int64 indices per tensor (tensors with none left out)."""
+
+    index: Mapping[str, torch.Tensor]
+    count: int
+    threshold: float  # the k-th largest magnitude (0.0 when nothing was asked for)
+    gathered: bool  # True: answered from the hinted gather; False: radix selection
+
+
+@dataclass
+class _Gathered:
+    names: list[str]
+    index: list[torch.Tensor]
+    keys: list[torch.Tensor]
+    total: int
+    hint_key: int  # the lowest key still gathered (raised by pruning)
+
+    def prune(self, count: int) -> bool:
+        """Keep only keys >= the count-th largest; False when ties leave it as large as before."""
+        threshold = int(torch.kthvalue(torch.cat(self.keys).cpu(), self.total - count + 1).values)
+        kept = [keys >= threshold for keys in self.keys]
+        total = sum(int(k.sum()) for k in kept)
+        if total == self.total:
+            return False
+        self.index = [i[k] for i, k in zip(self.index, kept)]
+        self.keys = [v[k] for v, k in zip(self.keys, kept)]
+        self.total, self.hint_key = total, threshold
+        return True
+
+
+class TopKAllocator:
+    """Exact top-k requests over a fixed scope of tensors, with per-stream hints.
+
+    ``gather_factor`` and ``gather_min`` bound a gather before it is pruned (see the module
+    docstring); they change the speed only, never the answer.
+    """
+
+    def __init__(
+        self, names: Sequence[str], shapes: Mapping[str, torch.Size], dtypes: Mapping[str, torch.dtype], *,
+        gather_factor: int = GATHER_FACTOR, gather_min: int = GATHER_MIN,
+    ) -> None:
+        self.names = list(names)
+        self.shapes = dict(shapes)
+        self.kdtype = key_dtype(dtypes[n] for n in self.names)
+        self.hints: dict[str, float] = {}  # per request stream (saved with a training state)
+        self.gather_factor, self.gather_min = gather_factor, gather_min
+        self._scratch: dict[torch.dtype, torch.Tensor] = {}
+
+    def select(
+        self, grads: Mapping[str, torch.Tensor | None], count: int, pool: EligiblePool, stream: str
+    ) -> Allocation:
+        """The top ``count`` eligible coordinates by |grad|; ``stream`` names the hint to use and update."""
+        if count <= 0:
+            return Allocation({}, 0, 0.0, True)
+        hint = self.hints.get(stream, 0.0)
+        limit = max(self.gather_factor * count, self.gather_min)
+        for attempt in (hint, hint * RETRY_FACTOR):
+            if not attempt > 0.0:  # also catches NaN
+                break
+            gathered = self._gather(grads, attempt, count, pool, limit)
+            if gathered is None:  # a tie too large to prune: let the radix selection handle it
+                break
+            if gathered.total >= count:
+                alloc, next_hint = _from_gathered(gathered, count, self.kdtype)
+                self.hints[stream] = next_hint
+                return alloc
+        alloc = self._radix(grads, count, pool)
+        self.hints[stream] = alloc.threshold * RADIX_BACKOFF
+        return alloc
+
+    def _buffer(self, dtype: torch.dtype, n: int, device: torch.device) -> torch.Tensor:
+        """A reused flat scratch buffer (fresh large allocations page-fault on every step)."""
+        buf = self._scratch.get(dtype)
+        if buf is None or buf.numel() < n or buf.device != device:
+            biggest = max(n, max(s.numel() for s in self.shapes.values()))
+            buf = self._scratch[dtype] = torch.empty(biggest, dtype=dtype, device=device)
+        return buf[:n]
+
+    def _keys(self, grad: torch.Tensor) -> torch.Tensor:
+        return magnitude_keys(grad, self.kdtype, out=self._buffer(self.kdtype, grad.numel(), grad.device))
+
+    def _gather(
+        self, grads: Mapping[str, torch.Tensor | None], hint: float, count: int, pool: EligiblePool, limit: int
+    ) -> _Gathered | None:
+        """Eligible coordinates with magnitude >= ``hint`` (pruned to the top ``count`` and ties
+        whenever more than ``limit`` were found); None when a tie defeats the pruning."""
+        out = _Gathered([], [], [], 0, _key_of(hint, self.kdtype))
+        for name in self.names:
+            grad = grads.get(name)
+            if grad is None:  # zeros: below any positive hint
+                continue
+            keys = self._keys(grad.detach())
+            above = torch.ge(keys, out.hint_key, out=self._buffer(torch.bool, keys.numel(), keys.device))
+            index = torch.nonzero(above).reshape(-1)
+            if index.numel() == 0:
+                continue
+            index = index[pool.at(name, index)]
+            if index.numel() == 0:
+                continue
+            out.names.append(name)
+            out.index.append(index)
+            out.keys.append(keys[index])
+            out.total += index.numel()
+            if out.total > limit and not out.prune(count):
+                return None
+        return out
+
+    def _radix(self, grads: Mapping[str, torch.Tensor | None], count: int, pool: EligiblePool) -> Allocation:
+        """The streamed radix selection (on CPU copies: the selector's histograms live on the CPU)."""
+        filled, eligible, device = {}, {}, torch.device("cpu")
+        for name in self.names:
+            mask = pool.full(name)
+            device = mask.device
+            eligible[name] = mask.cpu()
+            grad = grads.get(name)
+            filled[name] = grad.detach().cpu() if grad is not None else torch.zeros(self.shapes[name])
+        sel = select_topk(MappingSource(filled, self.names), count=count, eligible=eligible)
+        index = {}
+        for name in self.names:
+            chosen = torch.nonzero(sel.mask(name, filled[name], eligible[name]).reshape(-1)).reshape(-1)
+            if chosen.numel():
+                index[name] = chosen.to(device)
+        return Allocation(index, sel.kept, float(sel.threshold or 0.0), False)
+
+
+def _key_of(value: float, kdtype: torch.dtype) -> int:
+    """The integer key of a non-negative magnitude (inverse of ``key_to_float``)."""
+    if kdtype == torch.int64:
+        return int(torch.tensor([value], dtype=torch.float64).view(torch.int64)[0])
+    return int(torch.tensor([value], dtype=torch.float32).view(torch.int32)[0])
+
+
+def _from_gathered(gathered: _Gathered, count: int, kdtype: torch.dtype) -> tuple[Allocation, float]:
+    """The exact answer from a gather holding at least ``count`` candidates, and the next hint."""
+    pool = torch.cat(gathered.keys)
+    total = pool.numel()
+    threshold = int(torch.kthvalue(pool.cpu(), total - count + 1).values)
+    need = count - int((pool > threshold).sum())
+    index: dict[str, torch.Tensor] = {}
+    for name, idx, keys in zip(gathered.names, gathered.index, gathered.keys):
+        chosen = idx[keys > threshold]
+        if need > 0:
+            ties = idx[keys == threshold][:need]
+            need -= ties.numel()
+            chosen = torch.sort(torch.cat([chosen, ties])).values
+        if chosen.numel():
+            index[name] = chosen
+    rank = HINT_RANK * count
+    if total >= rank:
+        next_hint = key_to_float(int(torch.kthvalue(pool.cpu(), total - rank + 1).values), kdtype)
+    else:
+        next_hint = key_to_float(gathered.hint_key, kdtype) * HINT_BACKOFF
+    return Allocation(index, count, key_to_float(threshold, kdtype), True), next_hint
