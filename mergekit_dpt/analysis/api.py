@@ -16,10 +16,10 @@ from mergekit_dpt.analysis.overlap import (
     thresholds_for,
 )
 from mergekit_dpt.analysis.report import AnalysisReport
+from mergekit_dpt.checks import check_choice
 from mergekit_dpt.errors import ParameterError, split_items
 from mergekit_dpt.groups import GroupRules, assign_groups
-from mergekit_dpt.select import TieRule, check_percent
-from mergekit_dpt.select.radix import scope_sizes
+from mergekit_dpt.select import TieRule, check_percent, scope_sizes
 from mergekit_dpt.taskvector import TaskVector
 from mergekit_dpt.taskvector.loading import PathLike, load_inputs, metadata_of
 from mergekit_dpt.taskvector.source import VectorSource
@@ -77,8 +77,8 @@ def analyze(
     if len(inputs) > MAX_TASKS:
         raise ParameterError(f"analyze takes at most {MAX_TASKS} task vectors at once, got {len(inputs)}; "
                              "analyse them in smaller sets")
-    if scope not in SCOPES:
-        raise ParameterError(f"unknown --scope {scope!r}; choose one of {', '.join(SCOPES)}")
+    check_choice(scope, SCOPES, "--scope")
+    check_choice(method, ("auto", "fused", "three_pass"), "analysis method")
     percents = parse_k_list(k)
     tie_rule = TieRule.parse(rule)
     loaded = load_inputs(inputs, base=base, names=names, task_vectors=task_vectors,
@@ -95,8 +95,6 @@ def analyze(
     if fused is None and method == "fused":
         raise ParameterError("the two-pass analysis cannot run on these inputs (too many ties in a threshold "
                              "bucket, too many tasks, or the per-tensor scope); use method='auto'")
-    if method not in ("auto", "fused", "three_pass"):
-        raise ParameterError(f"unknown analysis method {method!r}; choose auto, fused or three_pass")
     if fused is not None:
         counts, thresholds = fused
     else:

@@ -2,14 +2,18 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import click
 
-from mergekit_dpt.cli.common import allow_flags, echo_json, include_exclude, progress_bar, quiet_flag, stdout_console
+from mergekit_dpt.cli.common import echo_json, input_options, progress_bar, quiet_flag, stdout_console
+
+if TYPE_CHECKING:
+    from mergekit_dpt.taskvector.options import InputOptions
 
 
 @click.command("analyze")
 @click.argument("inputs", nargs=-1, required=True, type=click.Path(dir_okay=True))
-@click.option("--base", type=click.Path(dir_okay=True), help="Inputs are fine-tuned checkpoints of this base.")
 @click.option("--k", "k_list", default="1,10,25,50", show_default=True, metavar="K1,K2,...",
               help="Mask ratios in percent, each in (0, 100].")
 @click.option("--scope", type=click.Choice(["global", "group", "tensor"]), default="global", show_default=True,
@@ -18,29 +22,20 @@ from mergekit_dpt.cli.common import allow_flags, echo_json, include_exclude, pro
               default="exact_count", show_default=True, help="Top-k tie semantics (exactly k kept by default).")
 @click.option("--group", "groups", multiple=True, metavar="NAME=REGEX",
               help="Layer-group rule, repeatable, first match wins; unmatched tensors go to 'other'.")
-@click.option("--names", metavar="A,B,...", help="Task names (default: the file names).")
 @click.option("--count-zeros", is_flag=True,
               help="Let coordinates a task left at exactly zero be active when K exceeds its non-zero share.")
-@click.option("--task-vectors", is_flag=True, help="Treat inputs as task vectors even without our metadata.")
-@include_exclude
-@allow_flags
+@input_options(base_help="Inputs are fine-tuned checkpoints of this base.")
 @click.option("--json", "as_json", is_flag=True, help="Print the report as JSON on stdout.")
 @click.option("--plot", type=click.Path(dir_okay=False), help="Save stacked group bars and the Overlap(K) curve.")
 @quiet_flag
 def analyze(
     inputs: tuple[str, ...],
-    base: str | None,
+    options: InputOptions,
     k_list: str,
     scope: str,
     rule: str,
     groups: tuple[str, ...],
-    names: str | None,
     count_zeros: bool,
-    task_vectors: bool,
-    include: str | None,
-    exclude: str | None,
-    allow_missing: bool,
-    allow_nonfinite: bool,
     as_json: bool,
     plot: str | None,
     quiet: bool,
@@ -60,7 +55,7 @@ def analyze(
     if len(inputs) < 2:
         raise click.UsageError("give at least two inputs to compare")
     percents = parse_k_list(k_list)
-    task_names = parse_names(names, len(inputs))
+    task_names = parse_names(options.names, len(inputs))
     if plot is not None:
         from mergekit_dpt.analysis.plot import require_matplotlib
 
@@ -72,9 +67,9 @@ def analyze(
         check_owned(Path(plot))  # refused before the analysis runs, not after
     with progress_bar("analysing", quiet) as update:
         report = run_analyze(
-            list(inputs), base=base, names=task_names, k=percents, scope=scope, rule=rule, groups=list(groups),
-            include=include, exclude=exclude, allow_missing=allow_missing, allow_nonfinite=allow_nonfinite,
-            task_vectors=task_vectors, progress=lambda stage, done, total: update(done, total, stage),
+            list(inputs), **options.replace(names=task_names).reading(), k=percents, scope=scope, rule=rule,
+            groups=list(groups), allow_nonfinite=options.allow_nonfinite,
+            progress=lambda stage, done, total: update(done, total, stage),
             zeros_active=count_zeros,
         )
     if plot is not None:

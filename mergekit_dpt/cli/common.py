@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import sys
 from collections.abc import Callable, Iterator
@@ -30,19 +31,58 @@ def echo_json(payload: Any) -> None:
     click.echo(json.dumps(payload, indent=2, sort_keys=False, default=str))
 
 
+ALLOW_MISSING_HELP = ("Use only the tensors every input holds ('merge' copies the others from the base); each "
+                      "left-out tensor is named on stderr and recorded in the output metadata.")
+ALLOW_NONFINITE_HELP = ("Accept NaN/Inf input values (they count as the largest magnitudes; 'merge' and 'extract' "
+                        "also write tensors that overflow, with a warning giving the counts) instead of refusing.")
+_OPTION_FLAGS = ("base", "names", "task_vectors", "include", "exclude", "allow_missing", "allow_nonfinite", "dtype")
+
+
+def input_options(
+    *,
+    base_help: str,
+    base_required: bool = False,
+    dtype: tuple[list[str], str | None, str] | None = None,
+    names: bool = True,
+) -> Callable[[F], F]:
+    """The input flags shared by ``merge``, ``analyze`` and ``extract``, handed to the command as one
+    :class:`~mergekit_dpt.taskvector.options.InputOptions` keyword argument ``options``.
+
+    ``dtype``: (choices, default, help) of ``--dtype``, or None for a command without an output dtype;
+    ``names``: whether the command takes several inputs (``--names`` and ``--task-vectors``).
+    """
+
+    def decorate(func: F) -> F:
+        @functools.wraps(func)
+        def command(**kwargs: Any) -> Any:
+            from mergekit_dpt.taskvector.options import InputOptions
+
+            given = {key: kwargs.pop(key) for key in _OPTION_FLAGS if key in kwargs}
+            return func(options=InputOptions(**given), **kwargs)
+
+        wrapped: Any = command
+        if dtype is not None:
+            choices, default, help_text = dtype
+            wrapped = click.option("--dtype", type=click.Choice(choices), default=default,
+                                   show_default=default is not None, help=help_text)(wrapped)
+        wrapped = click.option("--allow-nonfinite", is_flag=True, help=ALLOW_NONFINITE_HELP)(wrapped)
+        wrapped = click.option("--allow-missing", is_flag=True, help=ALLOW_MISSING_HELP)(wrapped)
+        wrapped = include_exclude(wrapped)
+        if names:
+            wrapped = click.option("--task-vectors", is_flag=True,
+                                   help="Treat inputs without mergekit_dpt metadata as task vectors.")(wrapped)
+            wrapped = click.option("--names", metavar="A,B,...", help="Task names (default: the input file stems).")(
+                wrapped)
+        wrapped = click.option("--base", required=base_required, type=click.Path(dir_okay=True), help=base_help)(
+            wrapped)
+        return wrapped
+
+    return decorate
+
+
 def include_exclude(func: F) -> F:
     func = click.option("--exclude", metavar="REGEX", help="Leave out tensors whose name matches REGEX.")(func)
     func = click.option("--include", metavar="REGEX", help="Only tensors whose name matches REGEX (re.search).")(func)
-    return func
-
-
-def allow_flags(func: F) -> F:
-    func = click.option(
-        "--allow-nonfinite", is_flag=True, help="Accept NaN/Inf values (they count as the largest magnitudes)."
-    )(func)
-    func = click.option(
-        "--allow-missing", is_flag=True, help="Use only the tensors every input holds, and say which were left out."
-    )(func)
     return func
 
 

@@ -2,36 +2,29 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import click
 
-from mergekit_dpt.cli.common import allow_flags, echo_json, include_exclude, overwrite_flag, progress_bar, quiet_flag
+from mergekit_dpt.cli.common import echo_json, input_options, overwrite_flag, progress_bar, quiet_flag
+
+if TYPE_CHECKING:
+    from mergekit_dpt.taskvector.options import InputOptions
 
 
 @click.command("extract")
 @click.argument("finetuned", type=click.Path(dir_okay=True))
-@click.option("--base", required=True, type=click.Path(dir_okay=True), help="The pretrained checkpoint theta_0.")
 @click.option("-o", "--output", required=True, type=click.Path(dir_okay=True), help="Task-vector file to write.")
-@click.option(
-    "--dtype",
-    type=click.Choice(["float32", "float64", "bfloat16", "float16", "same"]),
-    default="float32",
-    show_default=True,
-    help="Dtype of the stored vector ('same' keeps each tensor's dtype).",
-)
-@include_exclude
-@allow_flags
+@input_options(base_help="The pretrained checkpoint theta_0.", base_required=True, names=False,
+               dtype=(["float32", "float64", "bfloat16", "float16", "same"], "float32",
+                      "Dtype of the stored vector ('same' keeps each tensor's dtype)."))
 @overwrite_flag
 @quiet_flag
 @click.option("--json", "as_json", is_flag=True, help="Print a JSON summary on stdout.")
 def extract(
     finetuned: str,
-    base: str,
     output: str,
-    dtype: str,
-    include: str | None,
-    exclude: str | None,
-    allow_missing: bool,
-    allow_nonfinite: bool,
+    options: InputOptions,
     overwrite: bool,
     quiet: bool,
     as_json: bool,
@@ -46,8 +39,8 @@ def extract(
 
     with progress_bar("extracting", quiet) as update:
         summary = run_extract(
-            base, finetuned, output, dtype=dtype, include=include, exclude=exclude,
-            allow_missing=allow_missing, allow_nonfinite=allow_nonfinite,
+            str(options.base), finetuned, output, dtype=options.dtype or "float32", include=options.include,
+            exclude=options.exclude, allow_missing=options.allow_missing, allow_nonfinite=options.allow_nonfinite,
             progress=lambda done, total: update(done, total), overwrite=overwrite,
         )
     if as_json:

@@ -5,11 +5,14 @@ from __future__ import annotations
 import sys
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import click
 
-from mergekit_dpt.cli.common import echo_json, include_exclude, overwrite_flag, quiet_flag, stderr_console
+from mergekit_dpt.cli.common import echo_json, input_options, overwrite_flag, quiet_flag, stderr_console
+
+if TYPE_CHECKING:
+    from mergekit_dpt.taskvector.options import InputOptions
 
 DTYPE_CHOICES = ["same", "float32", "float64", "bfloat16", "float16"]
 
@@ -53,7 +56,8 @@ def _progress(quiet: bool) -> Iterator[Callable[[Any], None] | None]:
 @click.command("merge")
 @click.argument("inputs", nargs=-1, type=click.Path(dir_okay=True))
 @click.option("-m", "--method", metavar="NAME", help="Merge method (see 'dptmerge methods list').")
-@click.option("--base", type=click.Path(dir_okay=True), help="The pretrained checkpoint theta_0 (file or HF folder).")
+@input_options(base_help="The pretrained checkpoint theta_0 (file or HF folder).",
+               dtype=(DTYPE_CHOICES, None, "Output dtype of floating tensors.  [default: same]"))
 @click.option("-o", "--output", type=click.Path(dir_okay=True),
               help="Output: a .safetensors file, or a folder (HF layout, sharded, with the base's config files).")
 @click.option("--recipe", type=click.Path(dir_okay=False), help="A TOML recipe, or a mergekit-style YAML config.")
@@ -70,29 +74,17 @@ def _progress(quiet: bool) -> Iterator[Callable[[Any], None] | None]:
               help="Any other method parameter (validated; see 'dptmerge methods show NAME'). Repeatable.")
 @click.option("--mask", "masks", multiple=True, metavar="TASK=FILE",
               help="Restrict a task vector to a DPT mask file (TASK: name, input path or 1-based index).")
-@click.option("--names", metavar="A,B,...", help="Task names (default: the input file stems).")
-@click.option("--task-vectors", is_flag=True, help="Treat inputs without mergekit_dpt metadata as task vectors.")
 @click.option("--seed", type=click.IntRange(min=0), help="Seed of random methods (DARE, DELLA).  [default: 0]")
-@click.option("--dtype", type=click.Choice(DTYPE_CHOICES), help="Output dtype of floating tensors.  [default: same]")
 @click.option("--max-shard-size", metavar="SIZE", help="Shard size of folder outputs, e.g. 2GB (default 5GB).")
-@include_exclude
-@click.option("--allow-missing", is_flag=True,
-              help="Copy tensors that not every input holds from the base, leave out tensors the base lacks "
-                   "(each named on stderr and recorded in the output metadata).")
-@click.option("--allow-nonfinite", is_flag=True,
-              help="Merge NaN/Inf input values, and write merged or cast tensors that overflow (with a warning "
-                   "giving the counts, recorded in the metadata) instead of refusing.")
 @overwrite_flag
 @click.option("--threads", type=click.IntRange(min=1), default=1, show_default=True,
               help="torch threads. The work is chunked and memory-bound; one thread avoids oversubscription.")
 @quiet_flag
 @click.option("--json", "as_json", is_flag=True, help="Print a JSON summary on stdout.")
-def merge(inputs: tuple[str, ...], method: str | None, base: str | None, output: str | None, recipe: str | None,
-          k: str | None, k_candidates: str | None, score: str | None, lam: float | None, weights: str | None,
-          params: tuple[str, ...], masks: tuple[str, ...],
-          names: str | None, task_vectors: bool, seed: int | None, dtype: str | None, max_shard_size: str | None,
-          include: str | None, exclude: str | None, allow_missing: bool, allow_nonfinite: bool, overwrite: bool,
-          threads: int, quiet: bool, as_json: bool) -> None:
+def merge(inputs: tuple[str, ...], method: str | None, options: InputOptions, output: str | None,
+          recipe: str | None, k: str | None, k_candidates: str | None, score: str | None, lam: float | None,
+          weights: str | None, params: tuple[str, ...], masks: tuple[str, ...], seed: int | None,
+          max_shard_size: str | None, overwrite: bool, threads: int, quiet: bool, as_json: bool) -> None:
     """Merge INPUTS (fine-tuned checkpoints or task vectors) onto --base with --method.
 
     \b
@@ -107,6 +99,10 @@ def merge(inputs: tuple[str, ...], method: str | None, base: str | None, output:
     import torch
 
     torch.set_num_threads(threads)
+    base, dtype, task_vectors, include, exclude = (options.base, options.dtype, options.task_vectors,
+                                                   options.include, options.exclude)
+    names = str(options.names) if options.names is not None else None
+    allow_missing, allow_nonfinite = options.allow_missing, options.allow_nonfinite
     raw: dict[str, Any] = dict(_pairs(params, "-p/--param", "KEY=VALUE"))
     for flag, key, value in (("--k", "k", k), ("--lambda", "lambda", lam)):
         if value is not None:

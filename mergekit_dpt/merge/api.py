@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import warnings
 from collections.abc import Iterator, Mapping, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -28,6 +27,7 @@ from typing import Any
 
 import torch
 
+from mergekit_dpt.checks import check_choice, compile_filters
 from mergekit_dpt.errors import ParameterError
 from mergekit_dpt.io import CheckpointWriter, side_files
 from mergekit_dpt.merge.engine import DTYPES, MergePlan, MergeSummary, Progress, TensorMerger, compute_statistics, timer
@@ -54,14 +54,6 @@ def parse_weights(weights: str | Sequence[float] | None, num_tasks: int) -> tupl
     return values
 
 
-def _check_regex(pattern: str | None, option: str) -> None:
-    if pattern:
-        try:
-            re.compile(pattern)
-        except re.error as err:
-            raise ParameterError(f"invalid {option} regex {pattern!r}: {err}") from None
-
-
 def build_plan(
     method: str | MethodSpec,
     base: BaseLike | None,
@@ -86,14 +78,12 @@ def build_plan(
     weight_tuple = parse_weights(weights, num)
     if spec.validate is not None:
         spec.validate(parsed, weight_tuple)
-    if dtype not in DTYPES:
-        raise ParameterError(f"unknown --dtype {dtype!r}; choose one of {', '.join(DTYPES)}")
+    check_choice(dtype, DTYPES, "--dtype")
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise ParameterError(f"--seed must be a non-negative integer, got {seed!r}")
     if spec.requires_masks is not None and spec.requires_masks(parsed) and len(masks or {}) != num:
         raise ParameterError(f"method {spec.name!r} with these parameters needs a --mask for every input")
-    _check_regex(include, "--include")
-    _check_regex(exclude, "--exclude")
+    compile_filters(include, exclude)  # a bad regex is refused before any file opens
     opened = open_inputs(inputs, base=base, needs_base=spec.needs_base, names=names, masks=masks,
                          task_vectors=task_vectors, allow_missing=allow_missing, include=include,
                          exclude=exclude, method=spec.name, allow_nonfinite=allow_nonfinite,
@@ -120,10 +110,11 @@ def _file_size(paths: Sequence[Path]) -> int:
 
 
 def _describe(store: Any, label: str) -> dict[str, Any]:
-    files = [Path(p) for p in (getattr(store, "files", []) or [])]
+    files = [Path(p) for p in store.files] if store is not None else []
     info: dict[str, Any] = {"path": label, "size": _file_size(files)}
-    if hasattr(store, "header_sha256"):
-        info["header_sha256"] = store.header_sha256()
+    sha = store.header_sha256() if store is not None else None
+    if sha is not None:  # in-memory inputs have no header
+        info["header_sha256"] = sha
     return info
 
 

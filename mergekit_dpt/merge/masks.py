@@ -17,11 +17,10 @@ from typing import Any
 
 import torch
 
-from mergekit_dpt.errors import KeyMismatchError, ParameterError, ShapeMismatchError, format_names
+from mergekit_dpt.checks import check_mask_file
 from mergekit_dpt.provenance import read_provenance
 
 MASK_KIND = "mask"
-_MASK_DTYPES = (torch.bool, torch.uint8)
 
 
 class MaskFile:
@@ -35,25 +34,7 @@ class MaskFile:
 
     def check(self, keys: Iterable[str], shapes: Mapping[str, tuple[int, ...]], base_keys: set[str]) -> None:
         """Refuse masks of unknown tensors, wrong dtypes or shapes, and unexplained gaps."""
-        names = set(self.store.keys())
-        foreign = sorted(names - base_keys)
-        if foreign:
-            raise KeyMismatchError(f"mask file {self.label} holds tensors the base lacks: {format_names(foreign)}; "
-                                   "is it the mask of another model?", unexpected=foreign)
-        gaps = sorted(k for k in keys if k not in names)
-        if gaps and not self.complete:
-            raise KeyMismatchError(
-                f"mask file {self.label} has no tensor {format_names(gaps)}; a mask file must hold every merged "
-                "parameter, or say '\"complete\": true' in its metadata so that absent tensors mean an empty mask",
-                missing=gaps,
-            )
-        for key in sorted(names & set(shapes)):
-            dtype = self.store.dtype(key)
-            if dtype not in _MASK_DTYPES:
-                raise ParameterError(f"mask {key!r} in {self.label} has dtype {dtype}; masks are bool or uint8")
-            if tuple(self.store.shape(key)) != shapes[key]:
-                raise ShapeMismatchError(f"mask {key!r} in {self.label} has shape {list(self.store.shape(key))}, "
-                                         f"the parameter has {list(shapes[key])}")
+        check_mask_file(self.store, self.label, keys, shapes, base_keys, self.complete)
 
     def get(self, key: str, numel: int) -> torch.Tensor:
         """The flat bool mask of ``key`` (all False when the file is complete and lacks it)."""

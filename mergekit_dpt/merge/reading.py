@@ -10,7 +10,6 @@ every tensor of the base, whether it is merged or copied from the base (and why)
 from __future__ import annotations
 
 import os
-import re
 import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -19,13 +18,8 @@ from typing import Any
 
 import torch
 
-from mergekit_dpt.errors import (
-    KeyMismatchError,
-    NonFiniteError,
-    ParameterError,
-    ShapeMismatchError,
-    format_names,
-)
+from mergekit_dpt.checks import all_finite, check_finite, check_shape, filter_keys
+from mergekit_dpt.errors import KeyMismatchError, ParameterError, format_names
 from mergekit_dpt.merge.masks import MaskFile, open_mask
 from mergekit_dpt.taskvector import TaskVector
 from mergekit_dpt.taskvector.loading import default_names, load_inputs
@@ -48,8 +42,24 @@ class TaskInput:
     mask: MaskFile | None = None
     buffers: Buffers = field(default_factory=Buffers)
 
+    @property
+    def store(self) -> Any:
+        """The checkpoint its tensors are read from, key by key; None for an in-memory vector and the
+        zero reference. The only place that reads ``kind``, with :attr:`minus_base` and :attr:`zero`."""
+        return self.reader if self.kind in ("finetuned", "stored") else None
+
+    @property
+    def minus_base(self) -> bool:
+        """The stored tensors are a fine-tune: the delta is stored - base."""
+        return self.kind == "finetuned"
+
+    @property
+    def zero(self) -> bool:
+        """The base itself as the first input of a base-less merge: its delta is zero."""
+        return self.kind == "reference"
+
     def files(self) -> list[Path]:
-        return list(getattr(self.reader, "files", []) or [])
+        return list(self.reader.files) if self.reader is not None else []
 
 
 @dataclass(frozen=True)
@@ -98,7 +108,7 @@ class InputSet:
 
     def compute_dtype(self, key: str) -> torch.dtype:
         dtypes = [self.base.dtype(key)]
-        dtypes += [t.reader.dtype(key) for t in self.tasks if t.kind in ("finetuned", "stored")]
+        dtypes += [t.store.dtype(key) for t in self.tasks if t.store is not None]
         return compute_dtype(*dtypes)
 
     def base_nbytes(self, key: str) -> int:
@@ -106,9 +116,7 @@ class InputSet:
 
     def task_nbytes(self, task: int, key: str) -> int:
         t = self.tasks[task]
-        if t.kind in ("finetuned", "stored"):
-            return self.numel(key) * t.reader.dtype(key).itemsize
-        return 0
+        return 0 if t.store is None else self.numel(key) * t.store.dtype(key).itemsize
 
     def buffer(self, name: str, key: str, dtype: torch.dtype | None = None) -> torch.Tensor:
         """A reused flat buffer sized for ``key`` (compute dtype unless given)."""
@@ -125,11 +133,9 @@ class InputSet:
                    raw: Fetched | None = None) -> torch.Tensor:
         """Task ``task``'s delta of ``key`` into ``out`` (or into its prefetched buffer); NaN/Inf refused."""
         t = self.tasks[task]
-        if t.kind == "reference":
+        if t.zero:
             return out.zero_()
-        if t.kind == "vector":
-            if t.vector is None:  # pragma: no cover - open_inputs sets it for this kind
-                raise ParameterError(f"{t.label} has no task vector")
+        if t.vector is not None:
             out.copy_(t.vector.read_into(key, t.buffers).reshape(-1))
         else:
             stored = raw.tasks[task] if raw is not None else None
@@ -138,11 +144,11 @@ class InputSet:
             elif stored is not None:
                 out.copy_(stored)
             else:
-                _read_as(t.reader, key, out, self.buffers, out.dtype)
-            if t.kind == "finetuned":
+                _read_as(t.store, key, out, self.buffers, out.dtype)
+            if t.minus_base:
                 out.sub_(base)
         if not self.allow_nonfinite and not all_finite(out):
-            _raise_nonfinite(key, out, base, t.label, self.base_label)
+            check_finite(key, out, t.label, culprit=None if all_finite(base) else self.base_label)
         return out
 
     def sample_delta(self, task: int, key: str, ranges: Sequence[tuple[int, int]]) -> torch.Tensor | None:
@@ -151,24 +157,24 @@ class InputSet:
         None when the task cannot be read in pieces (an in-memory task vector).
         """
         t = self.tasks[task]
-        if t.kind == "vector" or not all(hasattr(s, "read_range") for s in (self.base, t.reader or self.base)):
+        if t.vector is not None:
             return None
         cdtype = self.compute_dtype(key)
         parts = []
         for start, stop in ranges:
-            if t.kind == "reference":
+            if t.zero:
                 parts.append(torch.zeros(stop - start, dtype=cdtype))
                 continue
-            values = t.reader.read_range(key, start, stop).to(cdtype)
-            if t.kind == "finetuned":
+            values = t.store.read_range(key, start, stop).to(cdtype)
+            if t.minus_base:
                 values = values - self.base.read_range(key, start, stop).to(cdtype)
             parts.append(values)
         return torch.cat(parts) if parts else torch.empty(0, dtype=cdtype)
 
     def can_prefetch(self) -> bool:
         """Whether every input is a file read by positional I/O (worth reading ahead in a thread)."""
-        stores = [self.base, *(t.reader for t in self.tasks if t.kind in ("finetuned", "stored"))]
-        return all(hasattr(s, "files") for s in stores) and all(t.kind != "vector" for t in self.tasks)
+        stores = [self.base, *(t.store for t in self.tasks if t.store is not None)]
+        return all(s.files for s in stores) and all(t.vector is None for t in self.tasks)
 
     def fetch(self, key: str, slot: str) -> Fetched:
         """Read ``key``'s stored base and task tensors into the buffers of ``slot`` (I/O only)."""
@@ -176,9 +182,9 @@ class InputSet:
         base = self.base.get_tensor(key, out=self.buffers.get(f"pre{slot}.base", n, self.base.dtype(key)))
         tasks: list[torch.Tensor | None] = []
         for i, t in enumerate(self.tasks):
-            if t.kind in ("finetuned", "stored"):
-                buf = self.buffers.get(f"pre{slot}.{i}", n, t.reader.dtype(key))
-                tasks.append(t.reader.get_tensor(key, out=buf).reshape(-1))
+            if t.store is not None:
+                buf = self.buffers.get(f"pre{slot}.{i}", n, t.store.dtype(key))
+                tasks.append(t.store.get_tensor(key, out=buf).reshape(-1))
             else:
                 tasks.append(None)
         return Fetched(key, base.reshape(-1), tasks)
@@ -197,12 +203,11 @@ class InputSet:
         """Close every file the inputs hold open (base, task checkpoints, mask files). Safe to call twice."""
         stores = [self.base, *(t.reader for t in self.tasks), *(t.mask.store for t in self.tasks if t.mask)]
         for store in stores:
-            close = getattr(store, "close", None)
-            if callable(close):
-                close()
+            if store is not None:
+                store.close()
 
     def files(self) -> list[Path]:
-        paths = list(getattr(self.base, "files", []) or [])
+        paths = list(self.base.files)
         for t in self.tasks:
             paths += t.files()
             if t.mask is not None:
@@ -217,27 +222,6 @@ def _read_as(store: Any, key: str, out: torch.Tensor, buffers: Buffers, dtype: t
     stage = buffers.get("stage", out.numel(), stored)
     out.copy_(store.get_tensor(key, out=stage).reshape(-1))
     return out
-
-
-def all_finite(values: torch.Tensor) -> bool:
-    """No NaN and no Inf in ``values`` (one sum in the common case)."""
-    if values.numel() == 0:
-        return True
-    total = float(values.sum())
-    if total == total and abs(total) != float("inf"):
-        return True
-    return bool(torch.isfinite(values).all())  # the sum may overflow on finite values
-
-
-def _raise_nonfinite(key: str, delta: torch.Tensor, base: torch.Tensor, label: str, base_label: str) -> None:
-    culprit = base_label if not all_finite(base) else label
-    nan = int(torch.isnan(delta).sum())
-    inf = int(torch.isinf(delta).sum())
-    raise NonFiniteError(
-        f"tensor {key!r} of {culprit} holds NaN or Inf values ({nan} NaN, {inf} Inf in the task vector of "
-        f"{label}); merging would spread them - fix or re-export the checkpoint, or pass --allow-nonfinite "
-        f"to merge them anyway"
-    )
 
 
 def open_inputs(
@@ -316,7 +300,7 @@ def _attach_material_masks(tasks: list[TaskInput]) -> None:
 
     for t in tasks:
         record = read_provenance(t.metadata) or {}
-        if t.mask is not None or t.kind != "finetuned" or record.get("kind") != "material":
+        if t.mask is not None or not t.minus_base or record.get("kind") != "material":
             continue
         path = Path(t.label)
         mask = path.with_name(f"{record.get('task') or path.name.split('.')[0]}.mask.safetensors")
@@ -339,19 +323,13 @@ def _task_index(spec: str, tasks: Sequence[TaskInput], labels: Sequence[str]) ->
     )
 
 
-def _regex_filter(keys: Sequence[str], include: str | None, exclude: str | None) -> list[str]:
-    inc = re.compile(include) if include else None
-    exc = re.compile(exclude) if exclude else None
-    return [k for k in keys if (inc is None or inc.search(k)) and not (exc and exc.search(k))]
-
-
 def _plan_keys(
     base: Any, base_label: str, tasks: list[TaskInput], loaded: Any, allow_missing: bool,
     include: str | None, exclude: str | None,
 ) -> InputSet:
-    aliases = dict(getattr(base, "aliases", {}) or {})
+    aliases = dict(base.aliases)
     floating = [k for k in base.keys() if base.dtype(k).is_floating_point and k not in aliases]
-    wanted = _regex_filter(floating, include, exclude)
+    wanted = filter_keys(floating, include, exclude, require=False)
     merged = set(loaded.keys) if loaded is not None else set(wanted)
     extra = sorted(merged - set(floating) - set(aliases))
     if extra and not allow_missing:
@@ -406,13 +384,11 @@ def _copied_reasons(
 
 def _check_shapes(inputs: InputSet) -> None:
     for t in inputs.tasks:
-        if t.kind == "reference":
+        if t.zero:
             continue
         for key in inputs.keys:
-            shape = tuple(t.vector.shape(key)) if t.vector is not None else tuple(t.reader.shape(key))
-            if shape != inputs.shape(key):
-                raise ShapeMismatchError(f"tensor {key!r} has shape {list(shape)} in {t.label} but "
-                                         f"{list(inputs.shape(key))} in {inputs.base_label}")
+            shape = t.vector.shape(key) if t.vector is not None else t.reader.shape(key)
+            check_shape(key, shape, inputs.shape(key), t.label, inputs.base_label)
 
 
 def _check_masks(inputs: InputSet) -> None:
@@ -429,7 +405,7 @@ def _nonfloat_disagreements(inputs: InputSet) -> list[str]:
             continue
         value = inputs.base.get_tensor(key)
         for t in inputs.tasks:
-            if t.kind == "finetuned" and key in t.reader.keys() and not torch.equal(t.reader.get_tensor(key), value):
+            if t.minus_base and key in t.reader.keys() and not torch.equal(t.reader.get_tensor(key), value):
                 differ.append(key)
                 break
     if differ:

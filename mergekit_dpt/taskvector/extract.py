@@ -11,11 +11,11 @@ from pathlib import Path
 
 import torch
 
-from mergekit_dpt.errors import NonFiniteError, ParameterError
+from mergekit_dpt.checks import check_choice, check_finite, filter_keys
+from mergekit_dpt.errors import NonFiniteError
 from mergekit_dpt.groups import GROUPS_METADATA_KEY
 from mergekit_dpt.provenance import METADATA_KEY, provenance
-from mergekit_dpt.taskvector.loading import TASK_VECTOR_KIND, base_identity, filter_keys, load_inputs
-from mergekit_dpt.taskvector.source import check_finite
+from mergekit_dpt.taskvector.loading import TASK_VECTOR_KIND, base_identity, load_inputs
 from mergekit_dpt.taskvector.stores import Buffers
 
 OUTPUT_DTYPES: dict[str, torch.dtype | None] = {
@@ -63,10 +63,8 @@ class ExtractSummary:
 
 
 def parse_dtype(name: str) -> torch.dtype | None:
-    try:
-        return OUTPUT_DTYPES[name]
-    except KeyError:
-        raise ParameterError(f"unknown dtype {name!r}; choose one of {', '.join(OUTPUT_DTYPES)}") from None
+    check_choice(name, OUTPUT_DTYPES, "--dtype")
+    return OUTPUT_DTYPES[name]
 
 
 def extract(
@@ -93,7 +91,7 @@ def extract(
     out_dtype = parse_dtype(dtype)
     loaded = load_inputs([finetuned], base=base, allow_missing=allow_missing)
     base_reader = loaded.base
-    aliases = dict(getattr(base_reader, "aliases", {}))
+    aliases = dict(base_reader.aliases)
     keys = filter_keys([k for k in loaded.keys if k not in aliases], include, exclude)
     vector = loaded.vectors[0].vector
     meta = provenance(

@@ -4,13 +4,13 @@ task-vector files (recognised from the metadata ``dptmerge extract`` writes)."""
 from __future__ import annotations
 
 import os
-import re
 import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from mergekit_dpt.checks import check_keys, check_shape, filter_keys
 from mergekit_dpt.errors import BaseMismatchError, CheckpointError, KeyMismatchError, ParameterError, format_names
 from mergekit_dpt.provenance import read_provenance
 from mergekit_dpt.taskvector.stores import TensorStore, floating_keys, store_label
@@ -60,7 +60,7 @@ def check_base(record: Mapping[str, Any] | None, base: Any, label: str) -> None:
     """BaseMismatchError when a task-vector file was extracted against another base."""
     recorded = (record or {}).get("base") or {}
     fingerprint = recorded.get("fingerprint")
-    if fingerprint is None:
+    if fingerprint is None or base.fingerprint() is None:  # an in-memory base has no fingerprint
         return
     if fingerprint != base.fingerprint():
         raise BaseMismatchError(
@@ -82,19 +82,6 @@ def parse_names(names: str | Sequence[str] | None, count: int) -> list[str] | No
     if len(items) != count or any(not n for n in items) or len(set(items)) != len(items):
         raise ParameterError(f"--names needs {count} distinct comma-separated names, got {names!r}")
     return items
-
-
-def filter_keys(keys: Sequence[str], include: str | None, exclude: str | None) -> list[str]:
-    """Keys matching ``include`` and not ``exclude`` (``re.search``)."""
-    try:
-        inc = re.compile(include) if include else None
-        exc = re.compile(exclude) if exclude else None
-    except re.error as err:
-        raise ParameterError(f"invalid --include/--exclude regex: {err}") from None
-    out = [k for k in keys if (inc is None or inc.search(k)) and not (exc and exc.search(k))]
-    if not out:
-        raise ParameterError(f"no tensor is left after --include {include!r} / --exclude {exclude!r}")
-    return out
 
 
 def load_inputs(
@@ -121,9 +108,9 @@ def load_inputs(
             loaded.append(LoadedVector(name, item, label, {}, False))
             continue
         reader = _open(item, label)
-        meta = reader.metadata() if hasattr(reader, "metadata") else {}
+        meta = reader.metadata()
         if is_task_vector(meta) or (task_vectors and base_reader is None):
-            if base_reader is not None and hasattr(base_reader, "fingerprint"):
+            if base_reader is not None:
                 check_base(read_provenance(meta), base_reader, label)
             loaded.append(LoadedVector(name, TaskVector.from_store(reader), label, meta, True, reader))
         elif base_reader is None:
@@ -146,7 +133,7 @@ def _warn_duplicates(loaded: Sequence[LoadedVector]) -> None:
     """An input given twice (whatever the spelling of its path) counts twice: say so."""
     seen: dict[str, str] = {}
     for v in loaded:
-        files = list(getattr(v.reader, "files", []) or [])
+        files = list(v.reader.files) if v.reader is not None else []
         try:
             ident = ",".join(sorted(f"{os.stat(f).st_dev}:{os.stat(f).st_ino}" for f in files)) if files else None
         except OSError:
@@ -159,9 +146,10 @@ def _warn_duplicates(loaded: Sequence[LoadedVector]) -> None:
 
 def _aliases(base: Any, loaded: Sequence[LoadedVector]) -> set[str]:
     """Names that alias another tensor (tied weights) in the base or in any input."""
-    names: set[str] = set(getattr(base, "aliases", {}) or {})
+    names: set[str] = set(base.aliases) if base is not None else set()
     for v in loaded:
-        names |= set(getattr(v.reader, "aliases", {}) or {})
+        if v.reader is not None:
+            names |= set(v.reader.aliases)
     return names
 
 
@@ -213,16 +201,7 @@ def _common_keys(loaded: Sequence[LoadedVector], allow_missing: bool) -> tuple[l
     if common != union and not allow_missing:
         ref = loaded[0]
         for v, keys in zip(loaded[1:], sets[1:]):
-            if keys != sets[0]:
-                missing = sorted(sets[0] - keys)
-                unexpected = sorted(keys - sets[0])
-                raise KeyMismatchError(
-                    f"tensor names differ between {ref.label} and {v.label}: missing from {v.label}: "
-                    f"{format_names(missing) or 'none'}; not in {ref.label}: {format_names(unexpected) or 'none'}. "
-                    f"Pass --allow-missing to use only the shared tensors.",
-                    missing,
-                    unexpected,
-                )
+            check_keys(sets[0], keys, ref.label, v.label)
     if not common:
         raise KeyMismatchError("the inputs share no floating tensor; nothing to compare")
     skipped = sorted(union - common)
@@ -233,16 +212,10 @@ def _common_keys(loaded: Sequence[LoadedVector], allow_missing: bool) -> tuple[l
 
 
 def _check_shapes(loaded: Sequence[LoadedVector], keys: Sequence[str]) -> None:
-    from mergekit_dpt.errors import ShapeMismatchError
-
     ref = loaded[0]
     for v in loaded[1:]:
         for key in keys:
-            if v.vector.shape(key) != ref.vector.shape(key):
-                raise ShapeMismatchError(
-                    f"tensor {key!r} has shape {list(v.vector.shape(key))} in {v.label} but "
-                    f"{list(ref.vector.shape(key))} in {ref.label}; inputs must share one architecture"
-                )
+            check_shape(key, v.vector.shape(key), ref.vector.shape(key), v.label, ref.label)
 
 
 def metadata_of(loaded: LoadedInputs) -> Mapping[str, str]:
@@ -255,4 +228,6 @@ def metadata_of(loaded: LoadedInputs) -> Mapping[str, str]:
     return {}
 
 
-__all__ = ["LoadedInputs", "LoadedVector", "base_identity", "check_base", "load_inputs", "store_label"]
+__all__ = [
+    "LoadedInputs", "LoadedVector", "base_identity", "check_base", "filter_keys", "load_inputs", "store_label",
+]

@@ -7,24 +7,9 @@ from collections.abc import Sequence
 
 import torch
 
-from mergekit_dpt.errors import NonFiniteError
+from mergekit_dpt.checks import check_finite
 from mergekit_dpt.taskvector.stores import Buffers, compute_dtype
 from mergekit_dpt.taskvector.vector import TaskVector
-
-
-def check_finite(name: str, values: torch.Tensor, label: str) -> None:
-    """NonFiniteError naming the tensor and file when ``values`` holds NaN or Inf."""
-    if values.numel() == 0:
-        return
-    low, high = torch.aminmax(values)  # one reduction; NaN propagates, +-Inf shows at an end
-    if math.isfinite(float(low)) and math.isfinite(float(high)):
-        return
-    nan = int(torch.isnan(values).sum())
-    inf = int(torch.isinf(values).sum())
-    raise NonFiniteError(
-        f"tensor {name!r} of {label} holds {nan} NaN and {inf} Inf values; fix the checkpoint "
-        f"or pass --allow-nonfinite to treat them as the largest magnitudes"
-    )
 
 
 class VectorSource:

@@ -25,7 +25,8 @@ from typing import Any
 
 import torch
 
-from mergekit_dpt.errors import KeyMismatchError, ShapeMismatchError, format_names
+from mergekit_dpt.checks import check_shape
+from mergekit_dpt.errors import KeyMismatchError, format_names
 from mergekit_dpt.taskvector.stores import (
     Buffers,
     DictStore,
@@ -79,11 +80,7 @@ class TaskVector:
             check_same_keys(base.keys(), finetuned.keys(), b_label, f_label)
             keys = floating_keys(base)
         for key in keys:
-            if base.shape(key) != finetuned.shape(key):
-                raise ShapeMismatchError(
-                    f"tensor {key!r} has shape {list(finetuned.shape(key))} in {f_label} but "
-                    f"{list(base.shape(key))} in {b_label}; both must come from the same architecture"
-                )
+            check_shape(key, finetuned.shape(key), base.shape(key), f_label, b_label)
         shapes = {k: base.shape(k) for k in keys}
         return cls([(1.0, _Diff(finetuned, base))], keys, shapes, {"base": b_label, "finetuned": f_label})
 
@@ -190,11 +187,7 @@ class TaskVector:
             return NotImplemented
         check_same_keys(self._keys, other._keys, "the left task vector", "the right task vector")
         for key in self._keys:
-            if self._shapes[key] != other._shapes[key]:
-                raise ShapeMismatchError(
-                    f"tensor {key!r} has shape {list(other._shapes[key])} in one task vector and "
-                    f"{list(self._shapes[key])} in the other"
-                )
+            check_shape(key, other._shapes[key], self._shapes[key], "the right task vector", "the left task vector")
         terms = list(self._terms) + [(sign * c, t) for c, t in other._terms]
         return TaskVector(terms, self._keys, self._shapes)
 
