@@ -227,7 +227,12 @@ def _choose_k(job: dict[str, Any], task_vectors: bool, include: str | None, excl
 
     score_spec, candidates = job["auto"]
     params = {k: v for k, v in job["params"].items() if k != "k"}
-    scorer = load_score(score_spec, job["base"], job["inputs"])
+    if score_spec == "motion" or score_spec.startswith("motion:"):  # the bundled motion model's validation error
+        from mergekit_dpt.motion.scoring import merge_scorer
+
+        scorer = merge_scorer(job["base"], job["inputs"], split=score_spec.partition(":")[2] or "val")
+    else:
+        scorer = load_score(score_spec)
     return choose_k(job["method"], job["base"], job["inputs"], scorer, candidates, names=job["names"],
                     weights=job["weights"], masks=job["masks"], seed=job["seed"], dtype=job["dtype"],
                     task_vectors=task_vectors, allow_missing=allow_missing, include=include, exclude=exclude,

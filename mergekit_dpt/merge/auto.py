@@ -86,13 +86,9 @@ def _fields(spec: MethodSpec) -> Sequence[Any]:
     return dataclasses.fields(spec.params)
 
 
-def load_score(text: str, base: Any, inputs: Sequence[Any]) -> Score:
-    """A score from ``MODULE:FUNCTION`` or ``motion[:SPLIT]`` (the bundled motion model)."""
-    if text == "motion" or text.startswith("motion:"):
-        from mergekit_dpt.motion.scoring import merge_scorer
-
-        split = text.partition(":")[2] or "val"
-        return merge_scorer(base, inputs, split=split)
+def load_score(text: str) -> Score:
+    """A score from ``MODULE:FUNCTION`` (the CLI resolves ``motion[:SPLIT]`` itself: merging never
+    imports the motion model)."""
     module_name, sep, attr = text.partition(":")
     if not sep or not module_name or not attr:
         raise ParameterError(f"--score expects MODULE:FUNCTION or 'motion', got {text!r}")
