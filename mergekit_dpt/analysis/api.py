@@ -61,7 +61,7 @@ def analyze(
     task_vectors: bool = False,
     progress: Progress | None = None,
     method: str = "auto",
-    zeros_active: bool = False,
+    count_zeros: bool = False,
 ) -> AnalysisReport:
     """Skill-conflict analysis of two or more task vectors (or fine-tuned checkpoints with ``base``).
 
@@ -69,7 +69,7 @@ def analyze(
     per-group category counts, pairwise overlaps with sign agreement, and cosine similarities.
     ``method``: ``"auto"`` (two streaming passes when the threshold buckets are small, else three),
     ``"fused"`` or ``"three_pass"`` (the results are identical). A coordinate a task left at exactly
-    zero is never active unless ``zeros_active`` (so a mask may hold fewer than k coordinates when K
+    zero is never active unless ``count_zeros`` (so a mask may hold fewer than k coordinates when K
     exceeds the task's non-zero share, as for DPT materials).
     """
     if len(inputs) < 2:
@@ -91,7 +91,7 @@ def analyze(
     fused = None
     if scope != "tensor" and method in ("auto", "fused"):
         fused = fused_counts(sources, loaded.keys, group_of, scope_of, sizes, percents, tie_rule, progress,
-                             zeros_active)
+                             count_zeros)
     if fused is None and method == "fused":
         raise ParameterError("the two-pass analysis cannot run on these inputs (too many ties in a threshold "
                              "bucket, too many tasks, or the per-tensor scope); use method='auto'")
@@ -100,7 +100,7 @@ def analyze(
     else:
         selections = thresholds_for(sources, percents, scope, scope_of, sizes, tie_rule)
         counts = count_masks(sources, loaded.keys, group_of, scope_of, percents, selections, tie_rule, progress,
-                             zeros_active)
+                             count_zeros)
         thresholds = selection_thresholds(selections)
     tasks = [v.name for v in loaded.vectors]
     cos, norms = cosine_matrix(counts.dots)
@@ -116,7 +116,7 @@ def analyze(
         norms=dict(zip(tasks, norms)),
         skipped=loaded.skipped,
         inputs=[v.label for v in loaded.vectors],
-        zeros_active=zeros_active,
+        zeros_active=count_zeros,
     )
 
 

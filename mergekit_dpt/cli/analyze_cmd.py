@@ -70,7 +70,7 @@ def analyze(
             list(inputs), **options.replace(names=task_names).reading(), k=percents, scope=scope, rule=rule,
             groups=list(groups), allow_nonfinite=options.allow_nonfinite,
             progress=lambda stage, done, total: update(done, total, stage),
-            zeros_active=count_zeros,
+            count_zeros=count_zeros,
         )
     if plot is not None:
         from mergekit_dpt.analysis.plot import plot_report

@@ -143,7 +143,7 @@ def analysis_stage(ws: Workspace, plain: Materials, dpt: Materials) -> dict[str,
             "plain": analyze([plain.plan, plain.pred], base=plain.base, names=["plan", "pred"], k=ks),
             "dpt": analyze([dpt.plan, dpt.pred], base=dpt.base, names=["plan", "pred"], k=ks),
             "dpt_count_zeros": analyze([dpt.plan, dpt.pred], base=dpt.base, names=["plan", "pred"], k=ks,
-                                       zeros_active=True),
+                                       count_zeros=True),
         }
         lo, hi = ks[0], ks[-1]
         stage.summary = ", ".join(

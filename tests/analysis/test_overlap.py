@@ -126,8 +126,8 @@ def test_two_pass_analysis_equals_three_pass(num_tasks, seed, rule, scope, ks, d
     shapes = {"a.0.w": (40, 3), "a.1.w": (77,), "emb": (9,)}
     vectors = [TaskVector.from_dict({n: (torch.round(torch.randn(s, generator=gen) * 3) / 3).to(dtype)
                                      for n, s in shapes.items()}) for _ in range(num_tasks)]
-    fused = analyze(vectors, k=ks, rule=rule, scope=scope, method="fused", zeros_active=True).to_json()
-    three = analyze(vectors, k=ks, rule=rule, scope=scope, method="three_pass", zeros_active=True).to_json()
+    fused = analyze(vectors, k=ks, rule=rule, scope=scope, method="fused", count_zeros=True).to_json()
+    three = analyze(vectors, k=ks, rule=rule, scope=scope, method="three_pass", count_zeros=True).to_json()
     assert fused == three
     auto = analyze(vectors, k=ks, rule=rule, scope=scope).to_json()  # zeros inactive: fused or fallback
     assert auto == analyze(vectors, k=ks, rule=rule, scope=scope, method="three_pass").to_json()
@@ -144,7 +144,7 @@ def test_untouched_coordinates_are_never_active() -> None:
         report = analyze(vectors, k=(10, 40, 50, 90, 100), rule=rule)
         assert [r.overlap_percent for r in report.results] == [0.0] * 5
         assert report.result(90).active == {"<task vector 0>": 40, "<task vector 1>": 40}
-        counted = analyze(vectors, k=(50,), rule=rule, zeros_active=True).results[0]
+        counted = analyze(vectors, k=(50,), rule=rule, count_zeros=True).results[0]
         assert counted.conflict > 0  # with --count-zeros, the zero ties fill the masks and collide
     three = analyze(vectors, k=(10, 50), method="three_pass").to_json()
     assert three == analyze(vectors, k=(10, 50)).to_json()
