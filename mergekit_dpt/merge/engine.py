@@ -28,11 +28,12 @@ from typing import Any
 
 import torch
 
+from mergekit_dpt.checks import all_finite
 from mergekit_dpt.errors import NonFiniteError, ParameterError
 from mergekit_dpt.io import TensorInfo
 from mergekit_dpt.merge import steps
 from mergekit_dpt.merge.context import TaskTensor, TensorStats
-from mergekit_dpt.merge.reading import Fetched, InputSet, all_finite
+from mergekit_dpt.merge.reading import Fetched, InputSet
 from mergekit_dpt.merge.registry import MethodSpec
 from mergekit_dpt.merge.selection import chunk_slices, keeps_zeros, selection_mask, shrink_to_selection
 from mergekit_dpt.merge.stats import (
