@@ -41,6 +41,19 @@ whole run 1.08x, 1.07x / 1.06x, 1.07x.
 
 With two threads on that oversubscribed machine every parallel kernel waits for a descheduled thread
 (a plain step took 4.4 s instead of 0.66 s), so thread-count comparisons need a quiet machine.
+
+FSDP2 (``sharding="fsdp"``) against data parallel, two CPU processes (gloo), one global batch split
+over the ranks; and the trainer's resident state per rank (parameters, gradients, masks, Theta_0
+anchors, optimiser state: local shards, counted tensor by tensor) for world 1 against world 2:
+
+    python benchmarks/bench_dpt.py --fsdp-compare --steps 16 --threads 1       # step time, fsdp / ddp
+    MALLOC_MMAP_THRESHOLD_=65536 python benchmarks/bench_dpt.py --fsdp-memory --d-model 512 --layers 16 \
+        --steps 4 --batch 4 --seq 16 --threads 1                                 # 51M parameters
+
+The peak RSS it also reports is the whole process's (the user's model and the CPU snapshot of Theta_0
+are replicated on every rank). Without ``MALLOC_MMAP_THRESHOLD_`` glibc raises its mmap threshold as
+FSDP frees its per-block buffers and then keeps the freed heap pages, so the RSS of FSDP ranks shows
+heap retention (about 1 GiB here), not live memory; the fixed threshold returns them.
 """
 
 from __future__ import annotations
@@ -49,8 +62,12 @@ import argparse
 import copy
 import functools
 import json
+import os
+import resource
 import statistics
+import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Callable
 from typing import Any
@@ -199,6 +216,120 @@ def summarise(
     }
 
 
+# FSDP2 vs data parallel ------------------------------------------------------------------------------
+def worker(args: argparse.Namespace) -> None:
+    """One rank of a ``--worker`` run (under torchrun, or alone as a world of one); rank 0 prints JSON."""
+    import torch.distributed as dist
+
+    from mergekit_dpt.dpt import distributed as ddp
+    from mergekit_dpt.dpt import init_from_env
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    if not init_from_env("gloo"):
+        store = dist.FileStore(os.path.join(tempfile.mkdtemp(prefix="bench_dpt_"), "store"), 1)
+        dist.init_process_group("gloo", store=store, rank=0, world_size=1)
+    rank, world = dist.get_rank(), dist.get_world_size()
+    torch.manual_seed(0)
+    model = TinyLM(args.vocab, args.d_model, args.layers, args.seq)
+    local = args.batch // world
+    batches = [(t[rank * local : (rank + 1) * local], y[rank * local : (rank + 1) * local])
+               for t, y in make_batches(args.steps, args.batch, args.seq, args.vocab, seed=1)]
+    share = 0.5 * max(1, args.steps // 2) / args.virtual_growth_steps
+    trainer = DPTTrainer(model, {"lm": lm_loss, "reg": reg_loss}, scope=r"^(embed|pos|encoder)",
+                         allocation={"lm": share, "reg": share}, lr=1e-4, progress=False, sharding=args.worker)
+    comm = [0.0]
+    _time_collectives(trainer, ddp, comm)
+    steps: list[float] = []
+    last, rss = [time.perf_counter()], [0.0]
+
+    def on_step(info: StepInfo) -> None:
+        now = time.perf_counter()
+        steps.append(now - last[0])
+        last[0] = now
+        rss[0] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # before result() gathers
+
+    trainer.fit(batches, epochs=1, on_step=on_step)
+    report = {"rank": rank, "state_mib": _state_bytes(trainer) / 2**20, "peak_rss_training_mib": rss[0],
+              "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+              "median_step_s": statistics.median(steps[2:] or steps), "dpt_collectives_s": comm[0] / len(steps)}
+    every = ddp.gather_objects(report)
+    if rank == 0:
+        print(json.dumps({"sharding": args.worker, "world": world, "threads": torch.get_num_threads(),
+                          "params": sum(p.numel() for p in model.parameters()), "ranks": every}))
+    dist.destroy_process_group()
+
+
+def _time_collectives(trainer: DPTTrainer, ddp: Any, total: list[float]) -> None:
+    """Time DPT's own collectives: the gradient all-reduce (data parallel) or the selection (FSDP:
+    histogram all-reduces and the local passes). FSDP's all-gathers and reduce-scatters happen inside
+    forward and backward and are not separated."""
+    def timed(fn: Callable[..., Any]) -> Callable[..., Any]:
+        def wrapper(*a: Any, **k: Any) -> Any:
+            start = time.perf_counter()
+            try:
+                return fn(*a, **k)
+            finally:
+                total[0] += time.perf_counter() - start
+        return wrapper
+
+    ddp.average_gradients = timed(ddp.average_gradients)
+    trainer.allocator.select = timed(trainer.allocator.select)  # type: ignore[method-assign]
+
+
+def _state_bytes(trainer: DPTTrainer) -> int:
+    """Resident trainer state on this rank: parameters, gradients, optimiser state (local shards),
+    masks, the union of masks and the Theta_0 anchors."""
+    from mergekit_dpt.dpt.sharding import local
+
+    def nbytes(t: Any) -> int:
+        return local(t).numel() * local(t).element_size() if isinstance(t, torch.Tensor) else 0
+
+    size = sum(nbytes(a) for a in trainer.anchors.values()) + sum(nbytes(a) for a in trainer.masks.assigned.values())
+    for task, c in trainer.copies.items():
+        size += sum(nbytes(p) + nbytes(p.grad) for p in c.module.parameters())
+        size += sum(nbytes(v) for state in c.optimizer.state.values() for v in state.values())
+        size += sum(nbytes(m) for m in trainer.masks.masks[task].values())
+    return size
+
+
+def launch(args: argparse.Namespace, sharding: str, world: int) -> dict[str, Any]:
+    flags = ["--worker", sharding, "--steps", str(args.steps), "--batch", str(args.batch), "--seq", str(args.seq),
+             "--d-model", str(args.d_model), "--layers", str(args.layers), "--vocab", str(args.vocab),
+             "--threads", str(args.threads), "--virtual-growth-steps", str(args.virtual_growth_steps)]
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={world}", __file__, *flags]
+    env = {**os.environ, "OMP_NUM_THREADS": str(args.threads or 1), "GLOO_SOCKET_IFNAME": "lo"}
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, check=False)
+    if proc.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd)} failed:\n{proc.stderr[-4000:]}")
+    return dict(json.loads(proc.stdout.strip().splitlines()[-1]))
+
+
+def fsdp_compare(args: argparse.Namespace, reps: int = 2) -> dict[str, Any]:
+    """Step time of FSDP2 and data-parallel DPT, two processes each, runs interleaved."""
+    runs: dict[str, list[dict[str, Any]]] = {"none": [], "fsdp": []}
+    for _ in range(reps):
+        for sharding in runs:
+            runs[sharding].append(launch(args, sharding, 2))
+    step = {s: statistics.median(r["ranks"][0]["median_step_s"] for r in rs) for s, rs in runs.items()}
+    comm = {s: statistics.median(r["ranks"][0]["dpt_collectives_s"] for r in rs) for s, rs in runs.items()}
+    return {"params": runs["none"][0]["params"], "global_batch": args.batch, "median_step_s": step,
+            "dpt_collectives_s_per_step": comm, "ratio_fsdp_over_ddp": step["fsdp"] / step["none"], "runs": runs}
+
+
+def fsdp_memory(args: argparse.Namespace) -> dict[str, Any]:
+    """Resident trainer state per rank: world 1 (unsharded, and FSDP of one rank) against FSDP world 2."""
+    one, fsdp1, fsdp2 = launch(args, "none", 1), launch(args, "fsdp", 1), launch(args, "fsdp", 2)
+    per_rank = max(r["state_mib"] for r in fsdp2["ranks"])
+    return {"params": one["params"], "state_mib_world1": one["ranks"][0]["state_mib"],
+            "state_mib_fsdp_world1": fsdp1["ranks"][0]["state_mib"], "state_mib_fsdp_world2_per_rank": per_rank,
+            "ratio_world2_over_world1": per_rank / one["ranks"][0]["state_mib"],
+            "peak_rss_mib": {"world1": one["ranks"][0]["peak_rss_mib"],
+                             "fsdp_world2": [r["peak_rss_mib"] for r in fsdp2["ranks"]]},
+            "peak_rss_training_mib": {"world1": one["ranks"][0]["peak_rss_training_mib"],
+                                      "fsdp_world2": [r["peak_rss_training_mib"] for r in fsdp2["ranks"]]}}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--d-model", type=int, default=256)
@@ -212,8 +343,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--stress", action="store_true", help="50:50 allocation within --steps (huge K per step)")
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     parser.add_argument("--json", default=None, help="also write the result to this file")
+    parser.add_argument("--fsdp-compare", action="store_true", help="FSDP2 vs data-parallel step, 2 processes")
+    parser.add_argument("--fsdp-memory", action="store_true", help="trainer state per rank, world 1 vs 2")
+    parser.add_argument("--worker", choices=("none", "fsdp"), help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
-    result = run(args)
+    if args.worker:
+        worker(args)
+        return 0
+    result = fsdp_compare(args) if args.fsdp_compare else fsdp_memory(args) if args.fsdp_memory else run(args)
     text = json.dumps(result, indent=2)
     print(text)
     if args.json:

@@ -5,6 +5,8 @@
   step of Algorithm 1 is :func:`mergekit_dpt.dpt.step.dpt_step`, to read beside the paper.
 * :func:`joint_reasoning` — fine-tune only the coordinates no given mask covers (the paper's JR stage).
 * :mod:`mergekit_dpt.dpt.mtl` — PCGrad and CAGrad gradient combiners for joint multi-task training.
+* ``DPTTrainer(..., sharding="fsdp")`` / :class:`FSDP` — task copies sharded by FSDP2 under ``torchrun``,
+  with the exact top-K of one process (:mod:`mergekit_dpt.dpt.sharding`).
 * Mask files: :func:`save_mask_file`, :func:`load_mask_file` (format in :mod:`mergekit_dpt.dpt.masks`).
 * Every loop takes one optimiser factory, ``optimizer(params, name)`` (:mod:`mergekit_dpt.dpt.optim`).
 """
@@ -20,9 +22,11 @@ from mergekit_dpt.dpt.materials import DPTResult
 from mergekit_dpt.dpt.mtl import CAGrad, MeanGrad, MTLResult, PCGrad, SumGrad, cagrad, mtl_train, pcgrad
 from mergekit_dpt.dpt.probe import AllocationProbe, probe_allocation
 from mergekit_dpt.dpt.scope import Outside
+from mergekit_dpt.dpt.sharding import FSDP
 from mergekit_dpt.dpt.trainer import DPTTrainer, StepInfo
 
 __all__ = [
+    "FSDP",
     "AllocationProbe",
     "CAGrad",
     "DPTResult",

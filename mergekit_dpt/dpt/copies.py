@@ -3,7 +3,8 @@
 The user's module is never modified: every copy is ``copy.deepcopy(model)`` moved to the training
 device. With the ``shared`` outside-scope policy the out-of-scope parameters are one set of tensors
 that every copy holds (passed through the deepcopy memo); with ``freeze`` they stop requiring grad in
-the copies.
+the copies. With FSDP sharding (:mod:`mergekit_dpt.dpt.sharding`) each copy gets rank 0's weights and
+is then wrapped by ``fully_shard``; its parameters are DTensors and the masks and anchors local shards.
 """
 
 from __future__ import annotations
@@ -16,10 +17,12 @@ from typing import Any
 import torch
 from torch import nn
 
+from mergekit_dpt.dpt import distributed as ddp
 from mergekit_dpt.dpt.config import DPTConfig
 from mergekit_dpt.dpt.masks import MaskedParams, MaskSet
 from mergekit_dpt.dpt.optim import OptimizerFactory, SchedulerFactory, build_optimizer
 from mergekit_dpt.dpt.scope import Outside, ParamPlan
+from mergekit_dpt.dpt.sharding import FSDP, check_layout, shard_module
 
 
 @dataclass
@@ -33,6 +36,7 @@ class TaskCopy:
     optimizer: torch.optim.Optimizer
     scheduler: Any | None
     masked: MaskedParams
+    sharded: bool = False  # FSDP: gradients arrive averaged over the ranks (reduce-scatter)
 
 
 def make_copies(
@@ -44,6 +48,7 @@ def make_copies(
     device: torch.device,
     optimizer: OptimizerFactory | None,
     scheduler: SchedulerFactory | None,
+    sharding: FSDP | None = None,
 ) -> dict[str, TaskCopy]:
     """One :class:`TaskCopy` per task (see the module docstring)."""
     originals = dict(model.named_parameters())
@@ -55,14 +60,21 @@ def make_copies(
     copies = {}
     for task in cfg.tasks:
         module = copy.deepcopy(model, dict(shared)).to(device)
-        params = dict(module.named_parameters())
-        if cfg.outside is Outside.FREEZE:
+        if cfg.outside is Outside.FREEZE:  # before sharding: FSDP2 keeps requires_grad as it finds it
+            frozen = dict(module.named_parameters())
             for name in plan.outside:
-                params[name].requires_grad_(False)
+                frozen[name].requires_grad_(False)
+        if sharding is not None:
+            ddp.broadcast_module(module)
+            shard_module(module, sharding)
+        params = dict(module.named_parameters())
+        if sharding is not None:
+            for name in plan.scoped:
+                check_layout(name, params[name], ddp.rank(), ddp.world_size())
         trainable = [p for p in module.parameters() if p.requires_grad]
         opt = build_optimizer(optimizer, trainable, task, cfg.lr[task])
         scoped = {name: params[name] for name in plan.scoped}
         masked = MaskedParams(scoped, anchors, masks.masks[task], masks.counts[task])
         sched = scheduler(opt, task) if scheduler is not None else None
-        copies[task] = TaskCopy(task, module, scoped, trainable, opt, sched, masked)
+        copies[task] = TaskCopy(task, module, scoped, trainable, opt, sched, masked, sharding is not None)
     return copies

@@ -30,7 +30,8 @@ from collections.abc import Iterable, Mapping, Sequence
 
 import torch
 
-from mergekit_dpt.errors import CheckpointError, ParameterError
+from mergekit_dpt.dpt.sharding import local
+from mergekit_dpt.errors import ParameterError
 
 _INT_OF = {
     torch.float64: torch.int64,
@@ -46,23 +47,31 @@ def bits(t: torch.Tensor) -> torch.Tensor:
 
 
 class MaskSet:
-    """Each task's bool mask over the scope, their union (assigned coordinates) and per-tensor counts."""
+    """Each task's bool mask over the scope, their union (assigned coordinates) and per-tensor counts.
 
-    def __init__(self, tasks: Sequence[str], shapes: Mapping[str, torch.Size], device: torch.device) -> None:
+    Sharded (FSDP), ``shapes`` are the local shards' and ``scope_size`` the whole scope's: ``counts``
+    are then local, while :meth:`size`, ``assigned_total`` and ``scope_size`` are global (kept from
+    the global counts that :meth:`add` is given).
+    """
+
+    def __init__(self, tasks: Sequence[str], shapes: Mapping[str, torch.Size], device: torch.device,
+                 scope_size: int | None = None) -> None:
         self.tasks = tuple(tasks)
         self.names = tuple(shapes)
         self.numel = {n: int(torch.Size(s).numel()) for n, s in shapes.items()}
         self.masks = {t: {n: torch.zeros(s, dtype=torch.bool, device=device) for n, s in shapes.items()} for t in tasks}
         self.assigned = {n: torch.zeros(s, dtype=torch.bool, device=device) for n, s in shapes.items()}
         self.counts = {t: dict.fromkeys(self.names, 0) for t in tasks}
+        self.totals = dict.fromkeys(self.tasks, 0)
         self.assigned_total = 0
+        self._scope_size = sum(self.numel.values()) if scope_size is None else scope_size
 
     @property
     def scope_size(self) -> int:
-        return sum(self.numel.values())
+        return self._scope_size
 
     def size(self, task: str) -> int:
-        return sum(self.counts[task].values())
+        return self.totals[task]
 
     def unassigned_total(self) -> int:
         return self.scope_size - self.assigned_total
@@ -71,14 +80,18 @@ class MaskSet:
         """Coordinates some other task owns and ``task`` does not (masks of ``task`` are assigned)."""
         return self.assigned_total - self.size(task)
 
-    def add(self, task: str, index: Mapping[str, torch.Tensor], *, fresh: bool) -> None:
-        """Give ``task`` the flat coordinates ``index``; ``fresh`` says they were unassigned."""
+    def add(self, task: str, index: Mapping[str, torch.Tensor], *, fresh: bool, total: int | None = None) -> None:
+        """Give ``task`` the flat coordinates ``index``; ``fresh`` says they were unassigned; ``total``:
+        how many were given over all shards (default: those of ``index``)."""
         for name, idx in index.items():
             self.masks[task][name].view(-1)[idx] = True
             self.counts[task][name] += idx.numel()
             if fresh:
                 self.assigned[name].view(-1)[idx] = True
-                self.assigned_total += idx.numel()
+        given = sum(idx.numel() for idx in index.values()) if total is None else total
+        self.totals[task] += given
+        if fresh:
+            self.assigned_total += given
 
     def unassigned(self) -> UnassignedPool:
         return UnassignedPool(self.assigned)
@@ -98,6 +111,7 @@ class MaskSet:
             for task in self.tasks:
                 union |= self.masks[task][name]
         self.assigned_total = sum(int(torch.count_nonzero(a)) for a in self.assigned.values())
+        self.totals = {t: sum(self.counts[t].values()) for t in self.tasks}
 
     def cpu(self, task: str) -> dict[str, torch.Tensor]:
         return {n: m.detach().cpu().clone() for n, m in self.masks[task].items()}
@@ -133,7 +147,8 @@ class MaskedParams:
     """Confine optimiser steps on ``params`` to ``masks`` (bit-exact; see the module docstring).
 
     ``counts[name]`` must hold the number of True entries of ``masks[name]`` (kept current by the
-    caller); full and empty masks take shortcuts.
+    caller); full and empty masks take shortcuts. Sharded parameters (DTensors) are confined on
+    their local shards, which ``anchors``, ``masks`` and ``counts`` then describe.
     """
 
     def __init__(
@@ -150,7 +165,7 @@ class MaskedParams:
         key = (dtype, like.device)
         buf = self._scratch.get(key)
         if buf is None or buf.numel() < like.numel():
-            biggest = max(p.numel() for p in self.params.values())
+            biggest = max(local(p).numel() for p in self.params.values())
             buf = self._scratch[key] = torch.empty(biggest, dtype=dtype, device=like.device)
         return buf[: like.numel()].view(like.shape)
 
@@ -162,9 +177,9 @@ class MaskedParams:
     def mask_gradients(self) -> None:
         """Zero every gradient outside its mask (parameters without a gradient are left alone)."""
         for name, param in self.params.items():
-            grad = param.grad
+            grad = None if param.grad is None else local(param.grad)
             count = self.counts[name]
-            if grad is None or count == param.numel():
+            if grad is None or count == grad.numel():
                 continue
             if count == 0:
                 grad.zero_()
@@ -175,10 +190,10 @@ class MaskedParams:
     def restore(self) -> None:
         """Reset every coordinate outside its mask to the anchor, bit for bit."""
         for name, param in self.params.items():
+            data, anchor = local(param.detach()), self.anchors[name]
             count = self.counts[name]
-            if count == param.numel():
+            if count == data.numel():
                 continue
-            data, anchor = param.detach(), self.anchors[name]
             if count == 0:
                 data.copy_(anchor)
                 continue
@@ -200,7 +215,7 @@ def reset_optimizer_state(optimizer: torch.optim.Optimizer, param: torch.Tensor,
         return
     for value in state.values():
         if isinstance(value, torch.Tensor) and value.shape == param.shape and value.is_floating_point():
-            value.view(-1)[index] = 0
+            local(value).view(-1)[index] = 0  # sharded: ``index`` is into the local shard
 
 
 def union(masks: Iterable[Mapping[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
@@ -247,16 +262,16 @@ def save_mask_file(
 
 
 def load_mask_file(path: str | os.PathLike[str]) -> dict[str, torch.Tensor]:
-    """The bool tensors of a mask file; CheckpointError if any tensor is not bool."""
+    """The masks of a mask file as bool tensors (uint8 entries: nonzero is True); the checks of
+    :func:`mergekit_dpt.checks.check_mask_file` refuse any other dtype."""
+    from mergekit_dpt.checks import check_mask_file
     from mergekit_dpt.io import open_checkpoint
 
-    out: dict[str, torch.Tensor] = {}
     with open_checkpoint(path) as ckpt:
-        for name in ckpt.keys():
-            if ckpt.dtype(name) != torch.bool:
-                raise CheckpointError(
-                    f"{path}: tensor {name!r} has dtype {ckpt.dtype(name)}; a mask file holds bool tensors "
-                    "(write one with DPTResult.save or mergekit_dpt.dpt.save_mask_file)"
-                )
-            out[name] = ckpt.get_tensor(name)
-    return out
+        names = list(ckpt.keys())
+        check_mask_file(ckpt, str(path), (), {n: tuple(ckpt.shape(n)) for n in names}, names, True)
+        return {n: _as_bool(ckpt.get_tensor(n)) for n in names}
+
+
+def _as_bool(mask: torch.Tensor) -> torch.Tensor:
+    return mask if mask.dtype == torch.bool else mask != 0

@@ -10,10 +10,16 @@ proportional to coverage: ``s_t = total * c_t / sum_u c_u``, clamped to ``bounds
 The probe runs every copy in ``eval()`` mode (no dropout), reads the first ``batches`` batches of each
 task's loader after ``set_epoch(0)``, and restores every global RNG afterwards, so it is deterministic
 and does not change the batches or the random draws of the run that follows.
+
+Sharded (FSDP: ``reduce`` given), each rank holds the Fisher values of its local shards; the coverage
+is found without gathering them (:func:`sharded_coverage`: a radix descent over the float64 keys
+with all-reduced per-bucket counts and Fisher sums), equal to the one-process value up to the order
+of float64 sums.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from fractions import Fraction
@@ -24,10 +30,12 @@ from torch import nn
 
 from mergekit_dpt.dpt.data import EpochBatches, Loaders, as_feeds, move_to, set_epoch
 from mergekit_dpt.dpt.scope import ScopeSpec, scope_predicate
+from mergekit_dpt.dpt.sharding import local
 from mergekit_dpt.dpt.state import capture_rng, restore_rng
 from mergekit_dpt.errors import ParameterError
 
 LossFn = Callable[[nn.Module, Any], torch.Tensor]
+Reduce = Callable[[torch.Tensor], None]  # sums a CPU tensor over the ranks, in place
 
 
 @dataclass(frozen=True)
@@ -59,6 +67,38 @@ def coverage(fisher: Sequence[torch.Tensor], mass: float) -> float:
     ordered = torch.sort(flat, descending=True).values
     needed = int(torch.searchsorted(torch.cumsum(ordered, 0), torch.tensor([mass * total], dtype=torch.float64)))
     return min(needed + 1, flat.numel()) / flat.numel()
+
+
+def sharded_coverage(fisher: Sequence[torch.Tensor], mass: float, reduce: Reduce) -> float:
+    """:func:`coverage` of Fisher values sharded across ranks (each passes its local shards)."""
+    flat = torch.cat([f.reshape(-1).double().cpu() for f in fisher]) if fisher else torch.zeros(0, dtype=torch.float64)
+    stats = torch.tensor([float(flat.sum()), float(flat.numel())], dtype=torch.float64)
+    reduce(stats)
+    total, n = float(stats[0]), int(stats[1])
+    if total <= 0:
+        return 0.0
+    target = mass * total
+    keys, values = flat.view(torch.int64), flat  # non-negative doubles: the bits sort like the values
+    prefix, decided, count_above, mass_above = 0, 0, 0, 0.0
+    for width in (16, 16, 16, 15):  # 63 bits, most significant first
+        bucket = torch.bitwise_and(torch.bitwise_right_shift(keys, 63 - decided - width), (1 << width) - 1)
+        hist = torch.stack([torch.bincount(bucket, minlength=1 << width).double(),
+                            torch.bincount(bucket, weights=values, minlength=1 << width)])
+        reduce(hist)
+        counts, sums = hist[0].flip(0), hist[1].flip(0)  # largest bucket first
+        reached = torch.nonzero(mass_above + torch.cumsum(sums, 0) >= target).reshape(-1)
+        if reached.numel() == 0:  # the float64 sums fall short of mass * total: every coordinate
+            return 1.0
+        pos = int(reached[0])
+        count_above += int(counts[:pos].sum())
+        mass_above += float(sums[:pos].sum())
+        chosen = (1 << width) - 1 - pos
+        prefix, decided = (prefix << width) | chosen, decided + width
+        inside = bucket == chosen
+        keys, values = keys[inside], values[inside]
+    value = float(torch.tensor([prefix], dtype=torch.int64).view(torch.float64)[0])
+    needed = count_above + max(1, math.ceil((target - mass_above) / value)) if value > 0 else n
+    return min(needed, n) / n
 
 
 def shares_from_coverage(
@@ -100,10 +140,12 @@ def probe_allocation(
     total: float = 1.0,
     bounds: tuple[float, float] = (0.1, 0.9),
     device: str | torch.device | None = None,
+    reduce: Reduce | None = None,
 ) -> AllocationProbe:
     """Task shares for :class:`~mergekit_dpt.dpt.DPTTrainer` from a gradient probe at ``model``'s weights.
 
-    ``model`` is never modified (its gradients are restored to what they were).
+    ``model`` is never modified (its gradients are restored to what they were). ``reduce``: the
+    model is FSDP-sharded and its gradients arrive averaged over the ranks (see the module docstring).
     """
     if batches < 1 or not 0 < mass <= 1:
         raise ParameterError(f"the probe needs batches >= 1 and 0 < mass <= 1, got {batches}, {mass}")
@@ -115,7 +157,7 @@ def probe_allocation(
     target = torch.device(device) if device is not None else next(iter(params.values())).device
     saved_rng, saved_grads, was_training = capture_rng(), {n: p.grad for n, p in params.items()}, model.training
     feeds = as_feeds(loaders, names)
-    fisher = {t: {n: torch.zeros_like(p, dtype=torch.float32) for n, p in params.items()} for t in names}
+    fisher = {t: {n: torch.zeros_like(local(p), dtype=torch.float32) for n, p in params.items()} for t in names}
     seen = 0
     try:
         model.eval()
@@ -136,8 +178,14 @@ def probe_allocation(
             p.grad = saved_grads[n]
     if seen == 0:
         raise ParameterError("the allocation probe got no batch from the loaders")
-    cover = {t: coverage(list(fisher[t].values()), mass) for t in names}
-    masses = {t: float(sum(float(f.sum()) for f in fisher[t].values())) for t in names}
+    if reduce is None:
+        cover = {t: coverage(list(fisher[t].values()), mass) for t in names}
+        masses = {t: float(sum(float(f.sum()) for f in fisher[t].values())) for t in names}
+    else:
+        cover = {t: sharded_coverage(list(fisher[t].values()), mass, reduce) for t in names}
+        summed = torch.tensor([sum(float(f.sum()) for f in fisher[t].values()) for t in names], dtype=torch.float64)
+        reduce(summed)
+        masses = dict(zip(names, (float(v) for v in summed.tolist())))
     return AllocationProbe(shares_from_coverage(cover, total, bounds), cover, masses, seen, mass)
 
 
@@ -149,4 +197,4 @@ def _accumulate(model: nn.Module, loss_fn: LossFn, batch: Any, params: Mapping[s
     loss.backward()
     for n, p in params.items():
         if p.grad is not None:
-            into[n].add_(p.grad.detach().float().square())
+            into[n].add_(local(p.grad.detach()).float().square())

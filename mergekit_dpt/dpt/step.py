@@ -26,7 +26,7 @@ from mergekit_dpt.dpt import distributed as ddp
 from mergekit_dpt.dpt.allocation import Schedule
 from mergekit_dpt.dpt.copies import TaskCopy
 from mergekit_dpt.dpt.masks import MaskSet, reset_optimizer_state
-from mergekit_dpt.dpt.topk import Allocation, TopKAllocator
+from mergekit_dpt.dpt.topk import Allocation, Allocator
 from mergekit_dpt.errors import ParameterError
 
 LossFn = Callable[[nn.Module, Any], torch.Tensor]
@@ -34,7 +34,7 @@ LossFn = Callable[[nn.Module, Any], torch.Tensor]
 
 def dpt_step(
     index: int, batch: Mapping[str, Any], copies: Mapping[str, TaskCopy], losses: Mapping[str, LossFn],
-    schedule: Schedule, masks: MaskSet, allocator: TopKAllocator, max_grad_norm: float | None = None,
+    schedule: Schedule, masks: MaskSet, allocator: Allocator, max_grad_norm: float | None = None,
 ) -> dict[str, torch.Tensor]:
     """Step ``index`` of Algorithm 1 on ``batch`` (task -> batch); returns each task's loss L_t."""
     out: dict[str, torch.Tensor] = {}
@@ -43,7 +43,8 @@ def dpt_step(
         f.optimizer.zero_grad(set_to_none=True)
         loss = checked_loss(task, losses[task](f.module, batch[task]))  # L_t on f_t
         loss.backward()  # grad of L_t
-        ddp.average_gradients(f.trainable)  # under torchrun: the mean over ranks, as DDP
+        if not f.sharded:  # FSDP's reduce-scatter already averaged them
+            ddp.average_gradients(f.trainable)  # under torchrun: the mean over ranks, as DDP
         k = schedule.quota(task, index)  # K_t (0 in the frozen phase)
         if k:  # growth: M_t = 1 at the top-K_t unassigned coordinates by |grad|
             grads = {n: p.grad for n, p in f.scoped.items()}
@@ -63,7 +64,7 @@ def dpt_step(
 
 def grow_mask(
     task: str, grads: Mapping[str, torch.Tensor | None], k: int, forced: int, masks: MaskSet,
-    allocator: TopKAllocator,
+    allocator: Allocator,
 ) -> list[Allocation]:
     """Add the top-``k`` coordinates by |grad| to ``task``'s mask and return them.
 
@@ -74,12 +75,12 @@ def grow_mask(
     forced = min(forced, masks.owned_by_others_total(task))
     if forced:
         joined.append(allocator.select(grads, forced, masks.owned_by_others(task), f"{task}/overlap"))
-        masks.add(task, joined[-1].index, fresh=False)
+        masks.add(task, joined[-1].index, fresh=False, total=joined[-1].count)
     rest = k - forced
     if rest > masks.unassigned_total():
         raise RuntimeError(f"task {task!r} needs {rest} coordinates but only {masks.unassigned_total()} are unassigned")
     joined.append(allocator.select(grads, rest, masks.unassigned(), task))
-    masks.add(task, joined[-1].index, fresh=True)
+    masks.add(task, joined[-1].index, fresh=True, total=joined[-1].count)
     return joined
 
 

@@ -7,7 +7,22 @@ The algorithm (the hinted gather, falling back to the streamed radix selection) 
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from typing import Protocol
+
+import torch
+
 from mergekit_dpt.select import Allocation, TopKAllocator
 from mergekit_dpt.select import EligiblePool as Pool
 
-__all__ = ["Allocation", "Pool", "TopKAllocator"]
+__all__ = ["Allocation", "Allocator", "Pool", "TopKAllocator"]
+
+
+class Allocator(Protocol):
+    """What the step asks for: ``TopKAllocator`` in one process or replicated, ``ShardedAllocator``
+    (:mod:`mergekit_dpt.dpt.sharding`) under FSDP; both exact, ties by global position."""
+
+    hints: dict[str, float]
+
+    def select(self, grads: Mapping[str, torch.Tensor | None], count: int, pool: Pool, stream: str) -> Allocation:
+        ...

@@ -32,6 +32,8 @@ import torch
 from torch import nn
 
 from mergekit_dpt.dpt import distributed as ddp
+from mergekit_dpt.dpt import sharded_state as sst
+from mergekit_dpt.dpt import sharding as shd
 from mergekit_dpt.dpt.allocation import Order, Schedule
 from mergekit_dpt.dpt.config import DPTConfig
 from mergekit_dpt.dpt.copies import TaskCopy, make_copies
@@ -47,7 +49,6 @@ from mergekit_dpt.dpt.resume import (
     check_schedule,
     check_state_options,
     fingerprint,
-    read_dpt_state,
     restoring,
     theta0_digest,
     write_dpt_state,
@@ -55,7 +56,7 @@ from mergekit_dpt.dpt.resume import (
 from mergekit_dpt.dpt.scope import Outside, ScopeSpec, describe_scope, plan_params
 from mergekit_dpt.dpt.state import capture_rng
 from mergekit_dpt.dpt.step import LossFn, dpt_step
-from mergekit_dpt.dpt.topk import TopKAllocator
+from mergekit_dpt.dpt.topk import Allocator, TopKAllocator
 from mergekit_dpt.errors import ParameterError
 from mergekit_dpt.groups import GroupRules
 
@@ -80,6 +81,9 @@ class DPTTrainer:
     ``scheduler(optimizer, task)`` an optional LR scheduler stepped once per training step.
     ``groups`` (``NAME=REGEX`` strings or :class:`GroupRules`) drive the per-group mask counts of the
     log and are stored in the materials. ``device`` defaults to the model's device.
+    ``sharding``: ``"none"`` (every rank holds whole copies; data parallel under ``torchrun``) or
+    ``"fsdp"`` / :class:`~mergekit_dpt.dpt.sharding.FSDP` (copies sharded by FSDP2, exact top-K
+    across the shards; see :mod:`mergekit_dpt.dpt.sharding`).
     """
 
     def __init__(
@@ -105,6 +109,7 @@ class DPTTrainer:
         log_path: str | os.PathLike[str] | None = None,
         log_every: int = 1,
         probe_batches: int = 8,
+        sharding: str | shd.FSDP = "none",
     ) -> None:
         if not isinstance(model, nn.Module):
             raise ParameterError(f"DPTTrainer needs an nn.Module, got {type(model).__name__}")
@@ -117,6 +122,9 @@ class DPTTrainer:
             train_mode=train_mode, log_every=log_every,
         )
         self.losses = dict(tasks)
+        self.sharding = shd.parse_sharding(sharding)
+        if self.sharding is not None:
+            shd.check_fsdp_options(self.cfg)
         self.device = torch.device(device) if device is not None else _device_of(model)
         self.plan = plan_params(model, scope)
         self.scope_description = describe_scope(scope)
@@ -132,20 +140,30 @@ class DPTTrainer:
         self._resumed: tuple[DPTState, str | os.PathLike[str]] | None = None  # the state resumed from, its file
         self.probe: AllocationProbe | None = None
         self.probe_batches = probe_batches
+        self._shard_file: Path | None = None  # FSDP: this rank's state file of the last save / resume
 
     def _build(self, model: nn.Module, optimizer: OptimizerFactory | None, scheduler: SchedulerFactory | None) -> None:
         """Theta_0, the masks, the task copies (broadcast from rank 0) and the allocator."""
         self.base = _snapshot(model)
         params = dict(model.named_parameters())
-        self.anchors = {n: self.base[n].to(self.device) for n in self.plan.scoped}  # no copy on the CPU
-        shapes = {n: params[n].shape for n in self.plan.scoped}
-        self.masks = MaskSet(self.cfg.tasks, shapes, self.device)
+        scoped = {n: params[n] for n in self.plan.scoped}
+        self.theta0 = theta0_digest({n: self.base[n] for n in self.plan.scoped})
+        if self.sharding is None:
+            self.anchors = {n: self.base[n].to(self.device) for n in scoped}  # no copy on the CPU
+        else:  # this rank's shards (FSDP2's dim-0 layout, checked once the copies are sharded)
+            self.anchors = shd.local_anchors(self.base, scoped, ddp.rank(), ddp.world_size(), self.device)
+        shapes = {n: self.anchors[n].shape for n in scoped}
+        self.masks = MaskSet(self.cfg.tasks, shapes, self.device, sum(p.numel() for p in scoped.values()))
         self.copies: dict[str, TaskCopy] = make_copies(
-            model, self.plan, self.cfg, self.masks, self.anchors, self.device, optimizer, scheduler
+            model, self.plan, self.cfg, self.masks, self.anchors, self.device, optimizer, scheduler, self.sharding
         )
-        for c in self.copies.values():
-            ddp.broadcast_module(c.module)
-        self.allocator = TopKAllocator(self.plan.scoped, shapes, {n: params[n].dtype for n in self.plan.scoped})
+        self.allocator: Allocator
+        if self.sharding is None:
+            for c in self.copies.values():
+                ddp.broadcast_module(c.module)
+            self.allocator = TopKAllocator(self.plan.scoped, shapes, {n: params[n].dtype for n in self.plan.scoped})
+        else:
+            self.allocator = shd.ShardedAllocator(self.plan.scoped, shapes, self.device)
 
     # the public surface ---------------------------------------------------------------------------
     @property
@@ -212,28 +230,43 @@ class DPTTrainer:
         """``allocation="auto"``: shares from a gradient probe at Theta_0 (deterministic, RNG-neutral)."""
         scoped = set(self.plan.scoped)
         first = self.copies[self.cfg.tasks[0]].module  # still at Theta_0: fit() has not stepped yet
+        reduce = None if self.sharding is None else shd.collective(self.device).all_reduce
         self.probe = probe_allocation(first, self.losses, feeds, scope=lambda n: n in scoped, device=self.device,
-                                      batches=self.probe_batches)
+                                      batches=self.probe_batches, reduce=reduce)
         self.cfg = replace(self.cfg, shares=self.probe.shares)
 
     def save_state(self, path: str | os.PathLike[str]) -> None:
-        """Write every copy, mask, optimiser/scheduler state, RNG state and counter (rank 0 writes)."""
+        """Write every copy, mask, optimiser/scheduler state, RNG state and counter (rank 0 writes;
+        under FSDP each rank its shard and rank 0 a manifest: :mod:`mergekit_dpt.dpt.sharded_state`)."""
         state = self._state(ddp.gather_objects(capture_rng()), ddp.gather_objects(self.batches.epoch_rng))
-        if ddp.is_main():
+        if self.sharding is not None:
+            written = sst.write_sharded(path, state, ddp.rank(), ddp.world_size(), ddp.barrier)
+            sst.remove_previous(self._shard_file, written)
+            self._shard_file = written
+        elif ddp.is_main():
             write_dpt_state(path, state)
         ddp.barrier()
 
     def resume(self, path: str | os.PathLike[str]) -> int:
         """Load a state written by :meth:`save_state`; the next :meth:`fit` continues from it."""
-        saved = read_dpt_state(path)
+        if self.sharding is None:
+            saved, source = sst.read_unsharded(path), Path(path)
+        else:
+            saved, source = sst.read_shard(path, ddp.rank(), ddp.world_size())
         check_resumable(saved, self._state([], []), path)
-        with restoring(path):
+        with restoring(source):
             for task, c in self.copies.items():
-                c.module.load_state_dict(saved.copies[task])
-                c.optimizer.load_state_dict(saved.optimizers[task])
+                if self.sharding is None:
+                    c.module.load_state_dict(saved.copies[task])
+                    c.optimizer.load_state_dict(saved.optimizers[task])
+                else:
+                    sst.load_local(c.module, c.optimizer, saved.copies[task], saved.optimizers[task])
                 if c.scheduler is not None:
                     c.scheduler.load_state_dict(saved.schedulers[task])
             self.masks.load({t: {n: m.to(self.device) for n, m in saved.masks[t].items()} for t in self.cfg.tasks})
+            if self.sharding is not None:
+                shd.global_totals(self.masks, self.device)
+                self._shard_file = source
             self.allocator.hints = {str(k): float(v) for k, v in saved.hints.items()}
             self.log.restore(saved.log)
             self.step = int(saved.step)
@@ -249,22 +282,27 @@ class DPTTrainer:
         return DPTState(
             step=self.step, epoch=epoch, batch=batch, steps_per_epoch=self.steps_per_epoch,
             schedule=self.schedule.to_json() if self.schedule else None,
-            fingerprint=fingerprint(self.cfg.to_json(), copies, theta0_digest(self.anchors)),
+            fingerprint=fingerprint(self.cfg.to_json(), copies, self.theta0),
             world_size=ddp.world_size(),
-            copies={t: c.module.state_dict() for t, c in copies.items()},
+            copies={t: sst.local_tree(c.module.state_dict()) for t, c in copies.items()},  # FSDP: local shards
             masks={t: dict(self.masks.masks[t]) for t in self.cfg.tasks},
-            optimizers={t: c.optimizer.state_dict() for t, c in copies.items()},
+            optimizers={t: sst.local_tree(c.optimizer.state_dict()) for t, c in copies.items()},
             schedulers={t: c.scheduler.state_dict() if c.scheduler is not None else None for t, c in copies.items()},
             hints=dict(self.allocator.hints), log=list(self.log.records), rng=rng, epoch_rng=epoch_rng,
         )
 
     def result(self) -> DPTResult:
-        """The materials (full state dicts), masks, log and run record as they are now."""
+        """The materials (full state dicts), masks, log and run record as they are now.
+
+        Under FSDP every rank must call it (each tensor is gathered in turn, a collective); every rank
+        gets the full materials and masks on the CPU.
+        """
+        first = self.copies[self.cfg.tasks[0]].scoped
         return DPTResult(
             tasks=self.cfg.tasks,
             base=self.base,
-            materials={t: _cpu_state(c.module) for t, c in self.copies.items()},
-            masks={t: self.masks.cpu(t) for t in self.cfg.tasks},
+            materials={t: shd.gather_state(c.module) for t, c in self.copies.items()},
+            masks={t: shd.gather_masks(self.masks.masks[t], first) for t in self.cfg.tasks},
             models=self.models,
             aliases=self.plan.aliases,
             log=list(self.log.records),
@@ -284,7 +322,7 @@ class DPTTrainer:
             "steps_done": self.step,
             "mask_sizes": {t: self.masks.size(t) for t in self.cfg.tasks},
             "world_size": ddp.world_size(),
-            "theta0_sha256": theta0_digest(self.anchors),
+            "theta0_sha256": self.theta0,
             "allocation_probe": self.probe.to_json() if self.probe is not None else None,
         }
 
@@ -331,12 +369,14 @@ class DPTTrainer:
             "new": dict(info.new), "size": {t: self.masks.size(t) for t in self.cfg.tasks},
         }
         if info.phase == "growth":
-            record["groups"] = {t: self.log.group_counts(self.masks.counts[t]) for t in self.cfg.tasks}
+            record["groups"] = {t: self.log.group_counts(self._counts(t)) for t in self.cfg.tasks}
         return record
 
 
-def _cpu_state(module: nn.Module) -> dict[str, torch.Tensor]:
-    return {k: v.detach().cpu() for k, v in module.state_dict().items()}
+    def _counts(self, task: str) -> dict[str, int]:
+        """|M_t| per scoped tensor (summed over the shards under FSDP: a collective)."""
+        counts = self.masks.counts[task]
+        return dict(counts) if self.sharding is None else shd.global_counts(counts, self.device)
 
 
 def _device_of(model: nn.Module) -> torch.device:

@@ -4,7 +4,8 @@ See :mod:`mergekit_dpt.select.rules` for the count and tie semantics and
 :mod:`mergekit_dpt.select.radix` for the streamed algorithm. Every top-K algorithm of the package
 lives here, behind these names: the streamed radix selection (``select_*``), the one-pass bracket
 for tensors in memory (``bracket_selection``), the hinted gather over a fixed scope
-(``TopKAllocator``) and the bucket primitives of fused two-pass consumers (``bucket_rank``,
+(``TopKAllocator``), the exact top-k over a scope sharded across processes (``sharded_topk``)
+and the bucket primitives of fused two-pass consumers (``bucket_rank``,
 ``resolve_bucket``). Other packages import only from ``mergekit_dpt.select``.
 """
 
@@ -22,17 +23,20 @@ from mergekit_dpt.select.selection import (
     select_topk,
     topk_mask,
 )
+from mergekit_dpt.select.sharded import Collective, ShardedTopK, sharded_topk
 from mergekit_dpt.select.source import MappingSource, SubsetSource, TensorSource, as_source
 
 __all__ = [
     "RADIX_BITS",
     "Allocation",
     "BucketRank",
+    "Collective",
     "EligiblePool",
     "MappingSource",
     "RankAnswer",
     "RankQuery",
     "Selection",
+    "ShardedTopK",
     "SubsetSource",
     "TensorSource",
     "TieRule",
@@ -53,6 +57,7 @@ __all__ = [
     "select_ranks",
     "select_scoped",
     "select_topk",
+    "sharded_topk",
     "top_histograms",
     "topk_mask",
 ]

@@ -13,7 +13,7 @@ holds, so exact-count masks can break ties by position without another pass.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -28,6 +28,8 @@ from mergekit_dpt.select.source import Eligibility, TensorSource, eligible_of
 RADIX_BITS = 16
 GATHER_LIMIT = 1 << 22  # bucket populations up to this many keys are sorted in memory
 _HIST_CHUNK = 1 << 20  # small tensors' histogram indices are pooled to this size before bincount
+
+Reduce = Callable[[torch.Tensor], None]  # sums an int64 CPU tensor over the processes, in place
 
 
 @dataclass(frozen=True)
@@ -118,14 +120,20 @@ class _Histogram:
 
 
 def scope_sizes(
-    source: TensorSource, scope_of: Mapping[str, int], eligible: Eligibility = None
+    source: TensorSource, scope_of: Mapping[str, int], eligible: Eligibility = None, reduce: Reduce | None = None
 ) -> dict[int, int]:
-    """Number of eligible coordinates per scope (reads eligibility masks, never tensor data)."""
+    """Number of eligible coordinates per scope (reads eligibility masks, never tensor data);
+    with ``reduce``, summed over the processes (every process must hold the same scope ids)."""
     sizes: dict[int, int] = {}
     for name in source.names():
         mask = eligible_of(eligible, name)
         n = source.numel(name) if mask is None else int(torch.count_nonzero(mask))
         sizes[scope_of[name]] = sizes.get(scope_of[name], 0) + n
+    if reduce is not None:
+        order = sorted(set(scope_of.values()))
+        total = torch.tensor([sizes.get(s, 0) for s in order], dtype=torch.int64)
+        reduce(total)
+        sizes = dict(zip(order, (int(v) for v in total.tolist())))
     return sizes
 
 
@@ -135,29 +143,36 @@ def find_ranks(
     scope_of: Mapping[str, int] | None = None,
     eligible: Eligibility = None,
     sampler: Sampler | None = None,
+    reduce: Reduce | None = None,
 ) -> list[RankAnswer]:
     """Answer every query exactly in as few streaming passes as the data allows.
 
     ``scope_of`` maps tensor names to scope ids (default: one scope 0 holding every tensor).
     Ranks must lie in 1..(eligible size of the scope). With a ``sampler`` (see
     :mod:`mergekit_dpt.select.bracket`), small top percentiles are answered in one pass.
+
+    ``reduce`` (sharded scopes: each process holds a part of every tensor) sums every histogram
+    and scope size over the processes in place; every pass is then a histogram pass (float32: two,
+    float64: four), so all processes find the same key, ``num_greater`` and ``num_equal`` of the
+    whole scope, while ``equal_per_tensor`` counts this process's own keys only. Every process must
+    call with the same names, scope ids and queries.
     """
     names = list(source.names())
     scopes = scope_of if scope_of is not None else dict.fromkeys(names, 0)
-    sizes = scope_sizes(source, scopes, eligible)
+    sizes = scope_sizes(source, scopes, eligible, reduce)
     states = [_State(q, remaining=q.rank, population=sizes.get(q.scope, 0)) for q in queries]
     for state in states:
         if not 1 <= state.query.rank <= state.population:
             raise ValueError(f"rank {state.query.rank} outside 1..{state.population} of scope {state.query.scope}")
     kdtype = key_dtype(source.dtype(n) for n in names)
-    if sampler is not None:
+    if sampler is not None and reduce is None:
         found = bracket_ranks(source, [(s.query.scope, s.query.rank) for s in states], scopes, sizes, eligible,
                               sampler, kdtype)
         for index, (key, greater, equal, per_tensor) in found.items():
             states[index].answer = RankAnswer(key, greater, equal, per_tensor)
     work = _Workspace(kdtype)
     while any(s.answer is None for s in states):
-        _run_pass(source, names, scopes, eligible, [s for s in states if s.answer is None], work)
+        _run_pass(source, names, scopes, eligible, [s for s in states if s.answer is None], work, reduce)
     return [s.answer for s in states if s.answer is not None]
 
 
@@ -168,6 +183,7 @@ def _run_pass(
     eligible: Eligibility,
     states: list[_State],
     work: _Workspace,
+    reduce: Reduce | None = None,
 ) -> None:
     bits = key_bits(work.kdtype)
     top = [s for s in states if s.decided == 0]
@@ -177,7 +193,7 @@ def _run_pass(
     sub_hists: dict[int, _Histogram] = {}
     for i, s in enumerate(narrow):
         s.tensor_hists = {}
-        if s.population > GATHER_LIMIT:
+        if s.population > GATHER_LIMIT or reduce is not None:  # sharded: histograms only (they add up)
             sub_hists[i] = _Histogram(1 << min(RADIX_BITS, bits - s.decided))
     for name in names:
         scope = scopes[name]
@@ -193,6 +209,11 @@ def _run_pass(
                 buf = work.get(f"shifted{s.decided}", keys.numel(), work.kdtype)
                 shifted[s.decided] = torch.bitwise_right_shift(keys, bits - s.decided, out=buf)
             _narrow_tensor(name, keys, shifted[s.decided], s, sub_hists.get(i), bits, work)
+    if reduce is not None:  # one collective per histogram, in an order every process shares
+        for scope in top_scopes:
+            reduce(hists[scope].flush())
+        for i in sorted(sub_hists):
+            reduce(sub_hists[i].flush())
     for s in top:
         counts = hists[s.query.scope].flush()
         _descend(s, counts[1:] if eligible is not None else counts[: 1 << RADIX_BITS], RADIX_BITS, bits)

@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 
 from mergekit_dpt.dpt import load_mask_file, pack_bits, save_mask_file, unpack_bits
 from mergekit_dpt.dpt.masks import MaskedParams, reset_optimizer_state, union
-from mergekit_dpt.errors import CheckpointError, ParameterError
+from mergekit_dpt.errors import ParameterError
 from mergekit_dpt.io import save_file
 from mergekit_dpt.provenance import provenance, read_provenance
 
@@ -81,8 +81,10 @@ def test_mask_file_round_trip_and_format(tmp_path: Path) -> None:
     with pytest.raises(ParameterError, match="bool"):
         save_mask_file(tmp_path / "bad.safetensors", {"w": torch.ones(2)}, {})
     save_file({"w": torch.ones(2)}, tmp_path / "float.safetensors")
-    with pytest.raises(CheckpointError, match="bool"):
-        load_mask_file(tmp_path / "float.safetensors")
+    with pytest.raises(ParameterError, match=r"'w' in .*float.safetensors has dtype torch.float32; masks are bool"):
+        load_mask_file(tmp_path / "float.safetensors")  # the checks of mergekit_dpt.checks.check_mask_file
+    save_file({"w": torch.tensor([0, 1, 2], dtype=torch.uint8)}, tmp_path / "u8.safetensors")
+    assert load_mask_file(tmp_path / "u8.safetensors")["w"].tolist() == [False, True, True]
 
 
 def test_union_is_coordinatewise_or() -> None:

@@ -85,3 +85,22 @@ def test_auto_allocation_resumes(tmp_path) -> None:
     resumed = again.fit(batches, epochs=2, state_path=state)  # probes the same shares, then resumes
     assert all(torch.equal(done.materials[t][k], resumed.materials[t][k])
                for t in done.tasks for k in done.materials[t])
+
+
+@pytest.mark.parametrize("world", [1, 2, 3])
+@pytest.mark.parametrize("mass", [0.5, 0.9, 1.0])
+def test_sharded_coverage_equals_coverage(world: int, mass: float) -> None:
+    """FSDP: each rank holds dim-0 chunks of every Fisher tensor; all-reduced histograms give the coverage."""
+    from mergekit_dpt.dpt.probe import sharded_coverage
+    from tests.select.test_sharded import ThreadWorld
+
+    gen = torch.Generator().manual_seed(0)
+    fisher = [torch.rand(7, 3, generator=gen) ** 4, torch.rand(5, generator=gen).round(), torch.zeros(3)]
+
+    def part(t: torch.Tensor, rank: int) -> torch.Tensor:
+        chunk = -(-t.shape[0] // world)
+        return t[rank * chunk : (rank + 1) * chunk]
+
+    got = ThreadWorld(world).run(lambda r, comm: sharded_coverage([part(f, r) for f in fisher], mass,
+                                                                  comm.all_reduce))
+    assert got == [pytest.approx(coverage(fisher, mass), abs=0)] * world

@@ -1,0 +1,119 @@
+"""``sharded_topk``: the exact top-k of tensors split across processes equals ``select_topk`` on the
+whole tensors, for any number of processes (simulated here by threads sharing a summing collective)."""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable
+from typing import Any
+
+import pytest
+import torch
+
+from mergekit_dpt.select import Collective, ShardedTopK, TieRule, select_topk, sharded_topk
+
+
+class ThreadWorld:
+    """``world`` threads that all-reduce / all-gather through shared slots and a barrier."""
+
+    def __init__(self, world: int) -> None:
+        self.world = world
+        self.barrier = threading.Barrier(world)
+        self.slots: list[torch.Tensor | None] = [None] * world
+        self.calls = [0] * world
+
+    def comm(self, rank: int) -> Collective:
+        def exchange(t: torch.Tensor) -> list[torch.Tensor]:
+            self.calls[rank] += 1
+            self.slots[rank] = t.clone()
+            self.barrier.wait()
+            got = [s for s in self.slots if s is not None]
+            self.barrier.wait()
+            return got
+
+        def all_reduce(t: torch.Tensor) -> None:
+            t.copy_(torch.stack(exchange(t)).sum(0))
+
+        def all_gather(t: torch.Tensor) -> torch.Tensor:
+            return torch.stack(exchange(t))
+
+        return Collective(all_reduce, all_gather, rank)
+
+    def run(self, fn: Callable[[int, Collective], Any]) -> list[Any]:
+        out: list[Any] = [None] * self.world
+        errors: list[BaseException] = []
+
+        def work(rank: int) -> None:
+            try:
+                out[rank] = fn(rank, self.comm(rank))
+            except BaseException as exc:  # surfaced below
+                errors.append(exc)
+                self.barrier.abort()
+
+        threads = [threading.Thread(target=work, args=(r,)) for r in range(self.world)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(60)
+        if errors:
+            raise errors[0]
+        return [o for o in out if o is not None]
+
+
+def _shard(t: torch.Tensor, rank: int, world: int) -> tuple[torch.Tensor, int]:
+    """FSDP2's dim-0 chunk of ``t`` held by ``rank`` (flat), and its flat start."""
+    chunk = -(-t.shape[0] // world)
+    first = min(rank * chunk, t.shape[0])
+    rows = t[first : first + chunk]
+    return rows.reshape(-1), first * (t[0].numel() if t.dim() > 1 else 1)
+
+
+def _tensors() -> dict[str, torch.Tensor]:
+    gen = torch.Generator().manual_seed(0)
+    out = {
+        "a": torch.randn(7, 3, generator=gen),
+        "b": torch.randn(5, generator=gen).round(),  # many ties (0, 1, 2 in magnitude)
+        "c": torch.randn(3, 4, generator=gen),  # 3 rows: empty shards for world > 3
+    }
+    out["a"][2] = 1.0  # ties across tensors and across shards
+    out["c"][0, :2] = -1.0
+    return out
+
+
+@pytest.mark.parametrize("world", [1, 2, 3, 5])
+@pytest.mark.parametrize("count", [1, 4, 9, 20, 36])
+def test_equals_select_topk_on_the_whole_tensors(world: int, count: int) -> None:
+    tensors = _tensors()
+    eligible = {n: torch.rand(t.shape, generator=torch.Generator().manual_seed(1)) > 0.2 for n, t in tensors.items()}
+    names = list(tensors)
+    expected = select_topk(tensors, count=count, rule=TieRule.EXACT_COUNT, eligible=eligible)
+    want = {n: torch.nonzero(expected.mask(n, t, eligible[n]).reshape(-1)).reshape(-1) for n, t in tensors.items()}
+
+    def fn(rank: int, comm: Collective) -> ShardedTopK:
+        local = {n: _shard(t, rank, world)[0] for n, t in tensors.items()}
+        elig = {n: _shard(m, rank, world)[0] for n, m in eligible.items()}
+        return sharded_topk(local, names, count, comm, elig)
+
+    answers = ThreadWorld(world).run(fn)
+    for name in names:  # local indices shifted to global flat positions, ranks in order
+        got = [ans.index[name] + _shard(tensors[name], r, world)[1] for r, ans in enumerate(answers)
+               if name in ans.index]
+        joined = torch.cat(got) if got else torch.empty(0, dtype=torch.int64)
+        assert torch.equal(joined, want[name]), (world, count, name)
+    assert {a.count for a in answers} == {sum(w.numel() for w in want.values())}  # at most the eligible
+    assert {a.threshold for a in answers} == {expected.threshold}
+
+
+def test_only_histograms_and_counts_are_exchanged() -> None:
+    """float32: the scope size (summed twice: for k's rank, and inside find_ranks), two histogram
+    passes and one gather of tie counts: five small collectives a call, whatever the tensors' size."""
+    tensors = _tensors()
+    threads = ThreadWorld(2)
+    threads.run(lambda r, comm: sharded_topk({n: _shard(t, r, 2)[0] for n, t in tensors.items()}, list(tensors),
+                                             5, comm))
+    assert threads.calls == [5, 5]
+
+
+def test_zero_count_selects_nothing() -> None:
+    answers = ThreadWorld(2).run(lambda r, comm: sharded_topk({"a": torch.ones(3)}, ["a"], 0, comm))
+    assert all(a.index == {} and a.count == 0 for a in answers)
