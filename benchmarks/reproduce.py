@@ -345,6 +345,11 @@ def draw(doc: dict[str, Any], out: Path) -> list[str]:
         curves[f"{fold}, DPT"] = cl.mean_curve([r.overlap["dpt"] for r in rs])
     jobs: dict[str, Any] = {"overlap.png": lambda p: fig.curves_figure({"Overlap(K), mean over seeds": curves}, p,
                                                                         xlabel="K (%)", ylabel="Overlap(K) (%)")}
+    from mergekit_dpt.study.tradeoff import tradeoff_figure
+
+    for fold, rs in runs.items():
+        jobs[f"tradeoff_{fold}.png"] = lambda p, f=fold, rs=rs: tradeoff_figure(
+            rp.aggregate(rs), p, f"ETH/UCY {f}, {len(rs)} seed(s)")
     for fold in doc["sweeps"]:
         first = runs[fold][0]
         jobs[f"groups_{fold}.png"] = lambda p, r=first: fig.groups_figure(r.overlap, r.config["group_k"], p)

@@ -1,7 +1,8 @@
 """``dptmerge demo``: the DPT paper's pipeline on the built-in simulator, in one command.
 
 Progress and one summary line per stage go to stderr; the table (or ``--json``) to stdout; ``--out``
-gets ``results.json``, ``table.md``, ``overlap.png``, ``groups.png`` and ``mask_evolution.png``.
+gets ``results.json``, ``table.md``, ``tradeoff.png`` (every model in the plan ADE / pred ADE plane),
+``overlap.png``, ``groups.png`` and ``mask_evolution.png``. The closing lines say what the run showed.
 """
 
 from __future__ import annotations
@@ -13,10 +14,11 @@ from typing import Any
 
 import click
 
-OUTPUT_FILES = ("results.json", "table.md", "overlap.png", "groups.png", "mask_evolution.png")
+OUTPUT_FILES = ("results.json", "table.md", "tradeoff.png", "overlap.png", "groups.png", "mask_evolution.png")
+
 
 @click.command("demo", context_settings={"help_option_names": ["-h", "--help"]})
-@click.option("--quick", is_flag=True, help="The small run CI uses (about a minute on 2 CPU cores).")
+@click.option("--quick", is_flag=True, help="The small run CI uses (a few minutes on 2 CPU cores).")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=Path("dptmerge-demo"),
               show_default=True, help="Folder for results.json, table.md and the figures.")
 @click.option("--work", type=click.Path(file_okay=False, path_type=Path), default=None,
@@ -31,10 +33,13 @@ OUTPUT_FILES = ("results.json", "table.md", "overlap.png", "groups.png", "mask_e
 def demo(quick: bool, out: Path, work: Path | None, seed: int, device: str, threads: int, as_json: bool,
          quiet: bool) -> None:
     """Pretrain, fine-tune, DPT, merge (TA, TIES, SM with and without DPT; JR; Ensemble; PCGrad, CAGrad),
-    evaluate and analyse skill conflicts on the simulator; print a table like the paper's.
+    evaluate and analyse skill conflicts on the simulator; print a table like the paper's, draw
+    tradeoff.png and say in three sentences what the run showed.
 
-    About 6 minutes on 2 CPU cores (--quick: about 1). The sizes are StudyConfig's "default" and "quick"
-    modes (mergekit_dpt.study.config); benchmarks/reproduce.py runs the same study on ETH/UCY.
+    The simulator's "robot" preset: the robot has a controller of its own and people give it way.
+    Fine-tunes and DPT materials keep their best validation epoch (or the pretrained weights). The sizes
+    are StudyConfig's "default" and "quick" modes (mergekit_dpt.study.config); benchmarks/reproduce.py
+    runs the same study on ETH/UCY.
     """
     import torch
 
@@ -76,14 +81,20 @@ def _write_outputs(result: Any, out: Path) -> list[str]:
     from mergekit_dpt.study import aggregate
     from mergekit_dpt.study import figures as fig
     from mergekit_dpt.study.render import markdown_table, overlap_lines
+    from mergekit_dpt.study.story import closing_lines
+    from mergekit_dpt.study.tradeoff import tradeoff_figure
 
     write_owned(out / "results.json", json.dumps(result.to_json(), indent=2, default=str) + "\n")
     table = markdown_table(aggregate([result]))
     lines = [f"# dptmerge demo ({result.config['mode']}), {result.data}, seed {result.seed}", "", table, ""]
     lines += [f"- {line}" for line in overlap_lines(result.overlap)]
+    lines += ["", *[f"- {line}" for line in closing_lines(aggregate([result]), _cosine(result))]]
     write_owned(out / "table.md", "\n".join(lines) + "\n")
     log = result.dpt.get("mask_evolution") or []
-    jobs = {"overlap.png": lambda p: fig.overlap_figure(result.overlap, p),
+    rows = aggregate([result])
+    title = f"dptmerge demo ({result.config['mode']}), seed {result.seed}"
+    jobs: dict[str, Any] = {"tradeoff.png": lambda p: tradeoff_figure(rows, p, title),
+            "overlap.png": lambda p: fig.overlap_figure(result.overlap, p),
             "groups.png": lambda p: fig.groups_figure(result.overlap, result.config["group_k"], p)}
     if log:
         jobs["mask_evolution.png"] = lambda p: fig.mask_evolution_figure(log, p)
@@ -97,6 +108,7 @@ def _print_report(result: Any) -> None:
     from mergekit_dpt.study import aggregate
     from mergekit_dpt.study.claims import claim_a, claim_b, claim_c, claim_d
     from mergekit_dpt.study.render import overlap_lines, rich_table
+    from mergekit_dpt.study.story import closing_lines
 
     console = Console(width=max(Console().width, 130))
     rows = aggregate([result])
@@ -110,3 +122,14 @@ def _print_report(result: Any) -> None:
     for claim in (claim_a([result.overlap["plain"]]), claim_b(by, [result.overlap["dpt"]]), claim_c(by), claim_d(by)):
         console.print(f"claim ({claim.key}) {claim.statement}: [bold]{claim.verdict}[/bold] — {claim.evidence}",
                       highlight=False)
+    kept = (result.extras or {}).get("kept") or {}
+    if kept:
+        console.print("kept on validation: " + "; ".join(f"{k}: {v}" for k, v in kept.items()), highlight=False)
+    console.print("What you saw (tradeoff.png draws it):", highlight=False)
+    for line in closing_lines(rows, _cosine(result)):
+        console.print(f"  - {line}", highlight=False)
+
+
+def _cosine(result: Any) -> float | None:
+    value = ((result.extras or {}).get("encoder_cosine") or {}).get("plain")
+    return float(value) if value is not None else None

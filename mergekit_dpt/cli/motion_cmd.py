@@ -310,7 +310,7 @@ def _print_summary(summary: RunSummary, as_json: bool) -> None:
     click.echo(f"{summary.stage}: wrote {summary.output}")
     click.echo(f"  data {summary.data}: {summary.n_train} training samples; model {summary.n_params:,} parameters")
     click.echo(f"  {summary.epochs} epoch(s) in {summary.wall_seconds:.1f} s ({summary.samples_per_s:.0f} samples/s); "
-               f"best epoch {summary.best_epoch + 1}")
+               f"{summary.kept}")
     click.echo(f"  val: plan ADE {_num(v.plan_ade)} FDE {_num(v.plan_fde)} | pred ADE {_num(v.pred_ade)} "
                f"FDE {_num(v.pred_fde)} | collision {_num(v.collision_rate)} (GT {_num(v.gt_collision_rate)}) "
                f"| miss {_num(v.miss_rate)}")

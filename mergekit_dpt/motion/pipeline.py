@@ -48,6 +48,7 @@ class RunSummary:
     samples_per_s: float  # training samples per second (each pretraining sample takes two steps)
     wall_seconds: float
     val: MotionMetrics
+    kept: str = ""  # which weights were kept and why (TrainResult.describe)
 
     def to_dict(self) -> dict[str, Any]:
         out = {k: v for k, v in self.__dict__.items() if k != "val"}
@@ -170,7 +171,9 @@ def _record(stage: str, spec: DataSpec, cfg: TrainConfig, result: TrainResult, *
         "stage": stage,
         "seed": cfg.seed,
         "train": {"epochs": cfg.epochs, "lr": cfg.lr, "betas": list(cfg.betas), "grad_clip": cfg.grad_clip,
-                  "lr_drop_at": cfg.lr_drop_at, "keep_best": cfg.keep_best, "best_epoch": result.best_epoch},
+                  "lr_drop_at": cfg.lr_drop_at, "keep_best": cfg.keep_best, "best_epoch": result.best_epoch,
+                  "score_start": cfg.score_start, "patience": cfg.patience, "epochs_run": len(result.history),
+                  "kept_start": result.kept_start},
         "data_spec": spec.describe(),
         **extra,
     }
@@ -189,5 +192,6 @@ def _summary(stage: str, output: PathLike, spec: DataSpec, model: UnifiedMotionM
         train_seconds=result.train_seconds,
         samples_per_s=result.samples_per_s,
         wall_seconds=time.perf_counter() - start,
-        val=result.history[result.best_epoch].val,
+        val=result.best.val,
+        kept=result.describe(),
     )

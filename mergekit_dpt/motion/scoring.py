@@ -63,3 +63,8 @@ def merge_scorer(base: Any, inputs: Sequence[Any], *, split: str = "val") -> Sco
     if not isinstance(base, (str, os.PathLike)):
         raise ParameterError("--score motion needs --base to be a motion model checkpoint file")
     return model_scorer(base, split=split)
+
+
+def scorer_entry(base: Any, inputs: Sequence[Any], option: str) -> Score:
+    """The ``mergekit_dpt.scorers`` entry point ``motion``: ``--score motion[:SPLIT]`` (default split: val)."""
+    return merge_scorer(base, inputs, split=option or "val")

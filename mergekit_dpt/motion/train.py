@@ -36,10 +36,22 @@ class TrainConfig:
     lr_drop_at: float = 0.8  # lr x 0.1 from this fraction of the epochs on (Social-Transmotion); 1 = never
     seed: int = 0
     keep_best: bool = True  # end with the parameters of the best validation epoch
+    score_start: bool = False  # also score the starting weights; if no epoch beats them, end with them
+    patience: int = 0  # stop after this many epochs without a better validation score (0 = run every epoch)
 
     def __post_init__(self) -> None:
         if self.epochs < 1 or self.lr <= 0 or not 0 < self.lr_drop_at <= 1 or self.grad_clip < 0:
             raise ParameterError("epochs >= 1, lr > 0, 0 < lr_drop_at <= 1 and grad_clip >= 0 are required")
+        if self.patience < 0:
+            raise ParameterError(f"patience must be >= 0, got {self.patience}")
+
+    @classmethod
+    def early_stopping(cls, epochs: int, lr: float, seed: int = 0, patience: int = 2) -> TrainConfig:
+        """The specialisation recipe of every post-pretraining stage: constant ``lr`` for at most ``epochs``
+        epochs, validation after each, stop after ``patience`` epochs without progress, end with the best
+        epoch's weights, or the starting weights if no epoch beat them."""
+        return cls(epochs=epochs, lr=lr, seed=seed, lr_drop_at=1.0, keep_best=True, score_start=True,
+                   patience=patience)
 
 
 @dataclass
@@ -61,13 +73,34 @@ class EpochRecord:
 @dataclass
 class TrainResult:
     history: list[EpochRecord] = field(default_factory=list)
-    best_epoch: int = 0
+    best_epoch: int = 0  # -1: the starting weights were kept (no epoch beat them on validation)
     train_seconds: float = 0.0  # time in the training steps only (no validation)
     samples_seen: int = 0
+    start: EpochRecord | None = None  # the starting weights' validation record (``score_start``)
+    stopped_early: bool = False  # ``patience`` ran out before the last epoch
 
     @property
     def samples_per_s(self) -> float:
         return self.samples_seen / max(self.train_seconds, 1e-9)
+
+    @property
+    def kept_start(self) -> bool:
+        return self.best_epoch < 0
+
+    @property
+    def best(self) -> EpochRecord:
+        """The record of the weights the model ended with."""
+        if self.kept_start and self.start is not None:
+            return self.start
+        return self.history[self.best_epoch]
+
+    def describe(self) -> str:
+        """One phrase: which weights were kept and why."""
+        ran = f"{len(self.history)} epoch{'s' if len(self.history) != 1 else ''}"
+        if self.kept_start:
+            return f"{ran}, none beat the starting weights on validation: kept them"
+        stop = ", stopped early" if self.stopped_early else ""
+        return f"{ran}{stop}, kept epoch {self.best_epoch + 1}"
 
 
 BatchHook = Callable[[int, int, int, dict[str, float]], None]  # (epoch, batch, n_batches, losses)
@@ -144,40 +177,60 @@ def fit(
     optims = [adam(s.params, cfg.lr, cfg.betas) for s in steps]  # fused where available
     drop_epoch = int(cfg.lr_drop_at * cfg.epochs) if cfg.lr_drop_at < 1 else cfg.epochs
     result, best, best_state = TrainResult(), float("inf"), None
+    if cfg.score_start:
+        start_metrics = evaluate(model, val)
+        result.start = EpochRecord(-1, {}, start_metrics, score(start_metrics), 0.0)
+        best, result.best_epoch = result.start.score, -1
+        best_state = _snapshot(model)
     for epoch in range(cfg.epochs):
         if epoch == drop_epoch and epoch > 0:
             for opt in optims:
                 for group in opt.param_groups:
                     group["lr"] = cfg.lr * 0.1
-        start, sums, count = time.perf_counter(), dict.fromkeys((s.name for s in steps), 0.0), 0
-        model.train()
-        train.set_epoch(epoch)
-        for i, batch in enumerate(train):
-            losses = {s.name: _step(model, s, opt, batch, cfg.grad_clip) for s, opt in zip(steps, optims)}
-            for k, v in losses.items():
-                sums[k] += v * len(batch)
-            count += len(batch)
-            if on_batch is not None:
-                on_batch(epoch, i, len(train), losses)
-        train_time = time.perf_counter() - start
+        record, count, train_time = _epoch(model, steps, optims, train, val, cfg, epoch, score, on_batch)
         result.train_seconds += train_time
         result.samples_seen += count
-        metrics = evaluate(model, val)
-        record = EpochRecord(
-            epoch, {k: v / max(count, 1) for k, v in sums.items()}, metrics, score(metrics),
-            time.perf_counter() - start,
-        )
         result.history.append(record)
         if record.score < best:
             best, result.best_epoch = record.score, epoch
-            if cfg.keep_best:
-                best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+            if cfg.keep_best or cfg.score_start:
+                best_state = _snapshot(model)
         if on_epoch is not None:
             on_epoch(record)
+        if cfg.patience and epoch - result.best_epoch >= cfg.patience and epoch < cfg.epochs - 1:
+            result.stopped_early = True
+            break
+    if not cfg.keep_best and not result.kept_start:
+        best_state = None  # the last epoch's weights stay
     if best_state is not None:
         model.load_state_dict(best_state)
     model.eval()
     return result
+
+
+def _epoch(model: nn.Module, steps: Sequence[Step], optims: Sequence[torch.optim.Optimizer], train: MotionLoader,
+           val: MotionLoader, cfg: TrainConfig, epoch: int, score: Callable[[MotionMetrics], float],
+           on_batch: BatchHook | None) -> tuple[EpochRecord, int, float]:
+    """One training epoch and its validation: (record, samples seen, seconds in the training steps)."""
+    start, sums, count = time.perf_counter(), dict.fromkeys((s.name for s in steps), 0.0), 0
+    model.train()
+    train.set_epoch(epoch)
+    for i, batch in enumerate(train):
+        losses = {s.name: _step(model, s, opt, batch, cfg.grad_clip) for s, opt in zip(steps, optims)}
+        for k, v in losses.items():
+            sums[k] += v * len(batch)
+        count += len(batch)
+        if on_batch is not None:
+            on_batch(epoch, i, len(train), losses)
+    train_time = time.perf_counter() - start
+    metrics = evaluate(model, val)
+    record = EpochRecord(epoch, {k: v / max(count, 1) for k, v in sums.items()}, metrics, score(metrics),
+                         time.perf_counter() - start)
+    return record, count, train_time
+
+
+def _snapshot(model: nn.Module) -> dict[str, Tensor]:
+    return {k: v.detach().clone() for k, v in model.state_dict().items()}
 
 
 def _step(model: nn.Module, step: Step, opt: torch.optim.Optimizer, batch: MotionBatch, clip: float) -> float:

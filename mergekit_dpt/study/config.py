@@ -23,6 +23,7 @@ class StudyConfig:
     model: str = "tiny"  # motion model preset: tiny (44k parameters), small (0.9M), paper (3.2M)
     # data ------------------------------------------------------------------------------------------
     data: str = "synthetic"  # data spec: synthetic (the built-in simulator) or eth_ucy:PATH
+    sim: str = "robot"  # synthetic: the simulator preset (motion.data.simulator.PRESETS); "social": the earlier one
     n_samples: int = 5000  # synthetic: samples over all splits (80 / 10 / 10)
     n_test: int = 2000  # synthetic: a test set of this many samples from separate episodes (0: the 10% split)
     stride: int = 1  # eth_ucy: train/val windows start every `stride` steps
@@ -38,7 +39,10 @@ class StudyConfig:
     #   ETH/UCY (benchmarks/results/README.md); the CLI keeps "paper" as its default
     forecaster_lambda: float | None = None  # weight of the forecaster's term (None: lambda_col)
     # fine-tunes, DPT, joint training ---------------------------------------------------------------
-    finetune_epochs: int = 3  # plain plan / pred fine-tunes (constant lr, last epoch kept)
+    finetune_epochs: int = 3  # plain plan / pred fine-tunes: at most this many epochs (constant lr)
+    select_on_val: bool = True  # fine-tunes and DPT materials: keep the epoch with the best validation score
+    #   on their own task, or the pretrained weights if none beats them (TrainConfig.early_stopping)
+    finetune_patience: int = 2  # fine-tunes stop after this many epochs without validation progress (0: never)
     finetune_lr: float = 1e-3  # also PCGrad / CAGrad (chosen on the validation split, see the results README)
     dpt_epochs: int = 3  # DPT: growth + frozen epochs together
     dpt_lr: float = 1e-3  # both copies, as the fine-tunes (the paper: 5e-6 / 2e-6 over 100 epochs)
@@ -69,6 +73,11 @@ class StudyConfig:
                      "dpt_epochs", "mtl_epochs", "jr_epochs"):
             _check(isinstance(getattr(self, name), int) and getattr(self, name) >= 1, name, getattr(self, name),
                    "an integer >= 1")
+        from mergekit_dpt.motion.data.simulator import PRESETS as SIM_PRESETS
+
+        _check(self.sim in SIM_PRESETS, "sim", self.sim, f"one of {sorted(SIM_PRESETS)}")
+        _check(isinstance(self.finetune_patience, int) and self.finetune_patience >= 0, "finetune_patience",
+               self.finetune_patience, "an integer >= 0")
         _check(self.n_samples >= 100, "n_samples", self.n_samples, ">= 100")
         _check(isinstance(self.n_test, int) and self.n_test >= 0, "n_test", self.n_test, "an integer >= 0")
         _check(self.max_neighbours >= 1, "max_neighbours", self.max_neighbours, ">= 1")
@@ -137,9 +146,12 @@ def _check(ok: bool, name: str, value: Any, expected: str) -> None:
 
 # Sizes measured on 2 shared CPU cores (torch threads = 1); see benchmarks/results/README.md.
 MODE_SIZES: dict[str, dict[str, Any]] = {
-    "quick": {"n_samples": 1500, "n_test": 500, "pretrain_epochs": 4, "finetune_epochs": 2, "dpt_epochs": 2,
-              "mtl_epochs": 1, "jr_epochs": 1, "analysis_k": (1.0, 10.0, 25.0, 50.0)},
-    "default": {},
+    # quick: the recipe chosen on the validation split (issue 17): a short joint pretraining, then fine-tunes
+    # (and DPT, same budget) of at most 3 epochs at 3e-4 that keep their best validation epoch
+    "quick": {"n_samples": 1500, "n_test": 500, "pretrain_epochs": 2, "finetune_epochs": 3, "dpt_epochs": 3,
+              "finetune_lr": 3e-4, "dpt_lr": 3e-4, "mtl_epochs": 1, "jr_epochs": 1,
+              "analysis_k": (1.0, 10.0, 25.0, 50.0)},
+    "default": {"pretrain_epochs": 3, "finetune_lr": 3e-4, "dpt_lr": 3e-4},
     "eth_ucy": {"stride": 4, "test_stride": 1, "pretrain_epochs": 8, "finetune_epochs": 4, "dpt_epochs": 4,
                 "mtl_epochs": 4, "finetune_lr": 1e-4, "dpt_lr": 1e-4, "jr_lr": 3e-5},
 }

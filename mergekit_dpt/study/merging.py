@@ -63,6 +63,22 @@ def changed_coordinates(base: Mapping[str, torch.Tensor], state: Mapping[str, to
     return {k: state[k] != base[k] for k in state if state[k].is_floating_point()}
 
 
+ENCODER_PREFIXES = ("embed.", "local_former.", "global_former.")  # the shared encoder (motion.dpt_stage)
+
+
+def encoder_cosine(materials: Materials) -> float:
+    """Cosine similarity of the two task vectors over the shared encoder's floating parameters."""
+    from mergekit_dpt.motion.checkpoint import load_model
+
+    base, plan, pred = (load_model(p).state_dict() for p in (materials.base, materials.plan, materials.pred))
+    names = [k for k in base if k.startswith(ENCODER_PREFIXES) and base[k].is_floating_point()]
+    dot = a2 = b2 = 0.0
+    for k in names:
+        a, b = (plan[k] - base[k]).double(), (pred[k] - base[k]).double()
+        dot, a2, b2 = dot + float((a * b).sum()), a2 + float((a * a).sum()), b2 + float((b * b).sum())
+    return dot / (a2**0.5 * b2**0.5) if a2 > 0 and b2 > 0 else 0.0
+
+
 class Evaluator:
     """Loads state dicts into one template model of the base's architecture and scores them."""
 

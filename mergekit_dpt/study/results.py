@@ -9,7 +9,8 @@ JSON schema (``schema`` = 1)::
                               "miss_rate": ..., "pred_ade": ..., "pred_fde": ..., "n_samples": ..., ...},
                   "detail": {"method": "sparse", "k": 1.0}}, ...],
      "overlap": {"plain": <AnalysisReport JSON>, "dpt": <...>, "dpt_count_zeros": <...>},
-     "dpt": {<DPTSummary JSON>}, "timings": {"stage": seconds}, "wall_seconds": ..., "machine": {...}}
+     "dpt": {<DPTSummary JSON>}, "timings": {"stage": seconds}, "wall_seconds": ..., "machine": {...},
+     "extras": {"encoder_cosine": {"plain": ..., "dpt": ...}, "kept": {"plan": "...", "pred": "..."}}}
 """
 
 from __future__ import annotations
@@ -59,6 +60,7 @@ class StudyResult:
     wall_seconds: float = 0.0
     machine: dict[str, Any] = field(default_factory=dict)
     schema: int = SCHEMA_VERSION
+    extras: dict[str, Any] = field(default_factory=dict)  # encoder cosines, which epochs were kept (issue 17)
 
     def method(self, name: str) -> MethodResult:
         for m in self.methods:

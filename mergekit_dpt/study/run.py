@@ -16,7 +16,15 @@ from torch import nn
 
 from mergekit_dpt.motion.metrics import constant_velocity, evaluate
 from mergekit_dpt.study.ensemble import Ensemble
-from mergekit_dpt.study.merging import DPT_NAMES, Evaluator, Materials, changed_coordinates, merge_settings, merged
+from mergekit_dpt.study.merging import (
+    DPT_NAMES,
+    Evaluator,
+    Materials,
+    changed_coordinates,
+    encoder_cosine,
+    merge_settings,
+    merged,
+)
 from mergekit_dpt.study.results import MethodResult, StudyResult, machine_info
 from mergekit_dpt.study.stages import Workspace, finetune_task, joint_reason, joint_train, pretrain_base, run_dpt
 
@@ -55,9 +63,11 @@ def run_study(ws: Workspace, base: Path | None = None, *, baselines: bool = True
     rank = {n: i for i, n in enumerate(ORDER)}
     methods.sort(key=lambda m: rank.get(m.name, len(rank)))
     dpt_record = {**summary.to_dict(), "mask_evolution": mask_evolution(seed_dir / "dpt" / "log.jsonl")}
+    extras = {"encoder_cosine": {"plain": encoder_cosine(plain), "dpt": encoder_cosine(dpt)},
+              "kept": dict(ws.notes)}
     return StudyResult(config=cfg.to_dict(), data=ws.spec.describe(), seed=cfg.seed, methods=methods, overlap=overlap,
                        dpt=dpt_record, timings=dict(ws.reporter.timings),
-                       wall_seconds=time.perf_counter() - start, machine=machine_info())
+                       wall_seconds=time.perf_counter() - start, machine=machine_info(), extras=extras)
 
 
 def joint_rows(ws: Workspace, ev: Evaluator, base: Path, sm_state: Any) -> list[MethodResult]:

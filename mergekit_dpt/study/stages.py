@@ -9,9 +9,11 @@
 Checkpoints go under the workspace's ``work`` folder. A stage whose output exists with the same
 *key* (the settings it depends on, in a ``.key`` file beside it) is reused, so an interrupted
 ``benchmarks/reproduce.py`` continues where it stopped; the demo works in a fresh folder.
-Post-pretraining stages all train at a constant learning rate for a fixed number of epochs and keep
-the last epoch (DPT, PCGrad/CAGrad and JR have no validation-based selection, so neither do the
-fine-tunes); the validation split is only used by ``--k auto`` and for the summary lines.
+Post-pretraining stages all train at a constant learning rate. With ``select_on_val`` (the default) the
+plain fine-tunes and the DPT materials follow one recipe: validation after every epoch, each keeps
+the epoch with the best score on its own task, or the pretrained weights when no epoch beats them
+(the summary line says so); the fine-tunes also stop after ``finetune_patience`` epochs without
+progress. PCGrad / CAGrad and JR keep their last epoch.
 """
 
 from __future__ import annotations
@@ -41,14 +43,14 @@ from mergekit_dpt.study.progress import Reporter, StageHandle, TickingLoader
 
 PRETRAIN_FIELDS = ("model", "data", "n_samples", "stride", "max_neighbours", "batch_size", "pretrain_epochs",
                    "pretrain_lr", "lambda_col", "forecaster_term", "forecaster_lambda", "pretrain_seed")
-FINETUNE_FIELDS = ("finetune_epochs", "finetune_lr", "seed")
-DPT_FIELDS = ("dpt_epochs", "dpt_lr", "allocation", "growth", "forced_overlap", "seed")
+FINETUNE_FIELDS = ("finetune_epochs", "finetune_lr", "seed", "select_on_val", "finetune_patience")
+DPT_FIELDS = ("dpt_epochs", "dpt_lr", "allocation", "growth", "forced_overlap", "seed", "select_on_val")
 
 
 def make_spec(cfg: StudyConfig, fold: str | None = None) -> DataSpec:
     """The data spec of a config (the simulator's data seed is fixed at 0; training seeds vary)."""
     if cfg.data == "synthetic":
-        return parse_data_spec(f"synthetic:n={cfg.n_samples}", max_neighbours=cfg.max_neighbours)
+        return parse_data_spec(f"synthetic:n={cfg.n_samples},sim={cfg.sim}", max_neighbours=cfg.max_neighbours)
     return parse_data_spec(cfg.data, fold=fold, stride=cfg.stride, max_neighbours=cfg.max_neighbours)
 
 
@@ -62,6 +64,7 @@ class Workspace:
     reporter: Reporter = field(default_factory=Reporter)
     device: str = "cpu"
     cache_dir: Path | None = None
+    notes: dict[str, str] = field(default_factory=dict)  # which weights each fine-tune kept
     _splits: dict[str, MotionSamples] | None = None
     _test: MotionSamples | None = None
 
@@ -100,10 +103,10 @@ TEST_SEED = 7919  # the simulator's seed of the separate synthetic test set (the
 
 
 def _simulated_test(spec: DataSpec, n: int) -> MotionSamples:
-    from mergekit_dpt.motion.data.simulator import CrowdSimConfig, simulate_samples
+    from mergekit_dpt.motion.data.simulator import simulate_samples
+    from mergekit_dpt.motion.data.spec import sim_config
 
-    cfg = CrowdSimConfig(n_pedestrians=spec.peds, walls=spec.walls)
-    return simulate_samples(n, TEST_SEED, cfg, spec.radius, spec.max_neighbours)
+    return simulate_samples(n, TEST_SEED, sim_config(spec), spec.radius, spec.max_neighbours)
 
 
 def _cached(path: Path, key: str) -> bool:
@@ -156,14 +159,19 @@ def finetune_task(ws: Workspace, base: Path, task: str, path: Path) -> Path:
     with ws.reporter.stage(f"fine-tune {task} (seed {cfg.seed})") as stage:
         if _cached(path, key):
             stage.summary = f"reused {path}"
+            ws.notes[f"{task} fine-tune"] = "reused"
             return path
-        train = TrainConfig(epochs=cfg.finetune_epochs, lr=cfg.finetune_lr, seed=cfg.seed, lr_drop_at=1.0,
-                            keep_best=False)
+        if cfg.select_on_val:
+            train = TrainConfig.early_stopping(cfg.finetune_epochs, cfg.finetune_lr, cfg.seed, cfg.finetune_patience)
+        else:
+            train = TrainConfig(epochs=cfg.finetune_epochs, lr=cfg.finetune_lr, seed=cfg.seed, lr_drop_at=1.0,
+                                keep_best=False)
         run = finetune(base, task, train, path, spec=ws.spec, lam=cfg.lambda_col, batch_size=cfg.batch_size,
                        cache_dir=ws.cache_dir, device=ws.device, on_batch=_bar(stage))
         _mark(path, key)
-        last = ws.evaluate(load_model(path, ws.device), "val")
-        stage.summary = f"{run.epochs} epochs, {run.samples_per_s:.0f} samples/s; {_val_line(last)}"
+        kept = ws.evaluate(load_model(path, ws.device), "val")
+        stage.summary = f"{run.kept}, {run.samples_per_s:.0f} samples/s; {_val_line(kept)}"
+        ws.notes[f"{task} fine-tune"] = run.kept
     return path
 
 
@@ -186,13 +194,22 @@ def run_dpt(ws: Workspace, base: Path, folder: Path, **changes: Any) -> DPTSumma
             base, folder, ws.spec, allocation=parse_ratio(cfg.allocation), growth=parse_growth(cfg.growth),
             epochs=cfg.dpt_epochs, lr={"plan": cfg.dpt_lr, "pred": cfg.dpt_lr}, batch_size=cfg.batch_size,
             forced_overlap=cfg.forced_overlap, lam=cfg.lambda_col, seed=cfg.seed, device=ws.device,
-            cache_dir=ws.cache_dir, progress=ws.reporter.enabled,
+            cache_dir=ws.cache_dir, progress=ws.reporter.enabled, select=cfg.select_on_val,
         )
         write_owned(folder / "summary.json", json.dumps(summary.to_dict(), indent=2, sort_keys=True) + "\n")
         _mark(run_json, key)
         shares = ", ".join(f"{t} {s:.2f}" for t, s in summary.shares.items())
-        stage.summary = f"shares {shares}; {summary.steps} steps"
+        stage.summary = f"shares {shares}; {summary.steps} steps" + _kept_line(summary.kept_epoch)
+        ws.notes.update({f"DPT {t} material": f"epoch {e}" if e else "the pretrained weights"
+                         for t, e in summary.kept_epoch.items()})
     return summary
+
+
+def _kept_line(kept: dict[str, int]) -> str:
+    if not kept:
+        return ""
+    parts = [f"{t} epoch {e}" if e else f"{t} the pretrained weights (no epoch beat them)" for t, e in kept.items()]
+    return "; kept " + ", ".join(parts)
 
 
 def _load_dpt_summary(folder: Path) -> DPTSummary:

@@ -55,3 +55,31 @@ def test_motion_dpt_command(tmp_path: Path) -> None:
                      k=(1, 10, 25, 50), include=r"^(embed|local_former|global_former)\.")
     assert [r.overlap_percent for r in report.results] == [0.0, 0.0, 0.0, 0.0]
     assert report.group_source == "metadata" and "L0" in report.group_order
+
+
+def test_dpt_selection_keeps_each_materials_best_validation_epoch(tmp_path: Path) -> None:
+    from mergekit_dpt.motion.data.samples import MotionLoader
+    from mergekit_dpt.motion.data.spec import load_splits
+    from mergekit_dpt.motion.dpt_stage import dpt_materials
+    from mergekit_dpt.motion.metrics import evaluate
+    from mergekit_dpt.motion.train import val_score
+
+    spec = parse_data_spec("synthetic:160", max_neighbours=4)
+    save_model(randomised(preset("tiny")), tmp_path / "base.safetensors", data=spec.to_dict())
+    common = {"epochs": 2, "batch_size": 32, "lr": {"plan": 3e-3, "pred": 3e-3}, "progress": False,
+              "cache_dir": tmp_path / "cache"}
+    picked = dpt_materials(tmp_path / "base.safetensors", tmp_path / "sel", spec, select=True, **common)
+    last = dpt_materials(tmp_path / "base.safetensors", tmp_path / "last", spec, **common)
+    assert set(picked.kept_epoch) == {"plan", "pred"} and not last.kept_epoch
+    val = MotionLoader(load_splits(spec, tmp_path / "cache")["val"], 256)
+    base = load_model(tmp_path / "base.safetensors")
+    for task, epoch in picked.kept_epoch.items():
+        score = val_score(task)
+        chosen = load_model(tmp_path / "sel" / f"{task}.safetensors")
+        s_chosen, s_base = score(evaluate(chosen, val)), score(evaluate(base, val))
+        s_last = score(evaluate(load_model(tmp_path / "last" / f"{task}.safetensors"), val))
+        assert s_chosen <= s_base and s_chosen <= s_last  # never worse than the start or the last epoch
+        if epoch == 0:
+            assert all(torch.equal(v, base.state_dict()[k]) for k, v in chosen.state_dict().items())
+        elif epoch == 2:
+            assert s_chosen == s_last

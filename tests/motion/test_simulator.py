@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from mergekit_dpt.errors import ParameterError
-from mergekit_dpt.motion.data.simulator import CrowdSimConfig, simulate, simulate_samples
+from mergekit_dpt.motion.data.simulator import CrowdSimConfig, sim_preset, simulate, simulate_samples
 
 
 def test_same_seed_same_samples_other_seed_other_samples() -> None:
@@ -44,3 +44,77 @@ def test_bad_config() -> None:
         CrowdSimConfig(steps=10)
     with pytest.raises(ParameterError):
         simulate_samples(0, 0)
+
+
+def _robot_gaps(cfg: CrowdSimConfig, episodes: int, seed: int) -> np.ndarray:
+    """Free gap (m) between the robot and its nearest person at each recorded step where nobody has just
+    entered (a person spawning beside the robot is no avoidance failure)."""
+    pos, gen = simulate(cfg, episodes, np.random.default_rng(seed))
+    gap = np.linalg.norm(pos[:, :, 1:] - pos[:, :, :1], axis=-1) - 2 * cfg.agent_radius  # (E, T, M-1)
+    stable = np.zeros_like(gap, bool)
+    stable[:, 3:] = True
+    for k in range(1, 4):
+        stable[:, k:] &= (gen[:, k:, 1:] == gen[:, :-k, 1:]) & (gen[:, k:, :1] == gen[:, :-k, :1])
+    nearest = np.where(stable, gap, np.inf).min(axis=-1)
+    return nearest[np.isfinite(nearest)]
+
+
+def test_robot_controller_keeps_its_clearance() -> None:
+    robot, social = sim_preset("robot"), sim_preset("social")
+    gaps, legacy = _robot_gaps(robot, 30, 0), _robot_gaps(social, 30, 0)
+    assert len(gaps) > 1000
+    # its full clearance in 90% of the steps; people walking into it (it brakes at only robot_max_accel)
+    # make most of the rest
+    assert np.percentile(gaps, 10) > robot.robot_clearance
+    assert (gaps < robot.robot_clearance / 2).mean() < 0.06
+    # as one more social-force walker (the social preset), the robot comes much closer to people
+    assert (legacy < robot.robot_clearance / 2).mean() > 2.5 * (gaps < robot.robot_clearance / 2).mean()
+
+
+def test_robot_follows_its_own_speed_profile_without_noise() -> None:
+    cfg = sim_preset("robot")
+    pos, gen = simulate(cfg, 10, np.random.default_rng(2))
+    same = gen[:, 1:, 0] == gen[:, :-1, 0]
+    speed = np.linalg.norm(np.diff(pos[:, :, 0], axis=1), axis=-1)[same] / cfg.dt
+    assert speed.max() <= 1.3 * cfg.robot_speed + 1e-6  # never faster than its cap
+    assert abs(np.median(speed) - cfg.robot_speed) < 0.15  # cruises at its own speed, not the crowd's
+    assert cfg.ped_speed - np.median(speed) > 0.2
+
+
+def _speed_behind(cfg: CrowdSimConfig, episodes: int, seed: int) -> tuple[float, float]:
+    """Mean speed (m/s) of pedestrians whose nearest agent ahead (within ~45 degrees, 2.5 m) is the robot,
+    and of those whose nearest agent ahead is another pedestrian, from the recorded positions."""
+    pos, gen = simulate(cfg, episodes, np.random.default_rng(seed))
+    vel = (pos[:, 2:] - pos[:, :-2]) / (2 * cfg.dt)  # (E, T-2, M, 2) central differences
+    p = pos[:, 1:-1]
+    ok = (gen[:, 2:] == gen[:, 1:-1]) & (gen[:, 1:-1] == gen[:, :-2])  # (E, T-2, M): the same person
+    speed = np.linalg.norm(vel, axis=-1)
+    heading = vel / np.maximum(speed[..., None], 1e-6)
+    rel = p[:, :, None] - p[:, :, :, None]  # (E, T-2, i, j, 2): from i to j
+    d = np.linalg.norm(rel, axis=-1)
+    ahead = (np.einsum("etijc,etic->etij", rel, heading) > 0.7 * d) & (d < 2.5) & ok[:, :, None, :]
+    M = p.shape[2]
+    ahead[:, :, np.arange(M), np.arange(M)] = False
+    dist = np.where(ahead, d, np.inf)
+    nearest, seen = dist.argmin(axis=-1), np.isfinite(dist.min(axis=-1)) & ok
+    seen[:, :, 0] = False  # pedestrians only
+    robot, person = seen & (nearest == 0), seen & (nearest != 0)
+    assert robot.sum() > 100 and person.sum() > 1000
+    return float(speed[robot].mean()), float(speed[person].mean())
+
+
+def test_pedestrians_react_to_the_robot_differently_than_to_each_other() -> None:
+    behind_robot, behind_person = _speed_behind(sim_preset("robot"), 40, 1)
+    assert behind_robot < 0.75 * behind_person  # people slow down for the robot, not for each other
+    # control: without yielders, people walk behind the same robot as behind a person
+    plain_robot, plain_person = _speed_behind(sim_preset("robot", yield_fraction=0.0), 40, 1)
+    assert abs(plain_robot - plain_person) < 0.1 * plain_person
+
+
+def test_social_preset_is_the_default_config_and_presets_check_names() -> None:
+    assert sim_preset("social") == CrowdSimConfig()
+    assert sim_preset("robot").robot_policy == "ttc"
+    with pytest.raises(ParameterError, match="unknown simulator preset"):
+        sim_preset("nope")
+    with pytest.raises(ParameterError, match="robot_policy"):
+        CrowdSimConfig(robot_policy="teleport")

@@ -53,3 +53,19 @@ def test_loader_is_seeded_trims_padding_and_rotates_rigidly() -> None:
     assert not np.allclose(first.traj.numpy(), rotated.traj.numpy())
     loader.set_epoch(1)
     assert not (next(iter(loader)).traj == rotated.traj).all()
+
+
+def test_synthetic_simulator_preset_option() -> None:
+    from mergekit_dpt.motion.data.spec import DataSpec, sim_config
+
+    assert parse_data_spec("synthetic").sim == "social"  # the behaviour before the robot preset
+    spec = parse_data_spec("synthetic:n=300,peds=4,sim=robot")
+    assert spec.describe() == "synthetic:n=300,peds=4,walls=1,seed=0,sim=robot"
+    assert DataSpec.from_dict(spec.to_dict()) == spec
+    cfg = sim_config(spec)
+    assert (cfg.robot_policy, cfg.n_pedestrians, cfg.walls) == ("ttc", 4, True)
+    assert "sim=" not in parse_data_spec("synthetic:300").describe()
+    with pytest.raises(DataError, match="sim='teleport'"):
+        parse_data_spec("synthetic:sim=teleport")
+    with pytest.raises(DataError, match="no simulator preset"):
+        DataSpec.from_dict({"kind": "synthetic", "sim": "teleport"})

@@ -1,9 +1,14 @@
 from __future__ import annotations
 
+from collections.abc import Callable
+
+import pytest
 import torch
 
+from mergekit_dpt.errors import ParameterError
 from mergekit_dpt.motion.data.samples import MotionLoader
 from mergekit_dpt.motion.data.spec import load_splits, parse_data_spec
+from mergekit_dpt.motion.metrics import MotionMetrics
 from mergekit_dpt.motion.model import UnifiedMotionModel, preset
 from mergekit_dpt.motion.train import (
     TrainConfig,
@@ -62,3 +67,48 @@ def test_finetuning_keeps_the_best_validation_epoch() -> None:
     from mergekit_dpt.motion.metrics import evaluate
 
     assert abs(evaluate(model, val).pred_ade - best.val.pred_ade) < 1e-6
+
+
+def _scripted(values: list[float]) -> Callable[[MotionMetrics], float]:
+    """A validation score that ignores the metrics and returns ``values`` in turn (start first)."""
+    it = iter(values)
+    return lambda m: next(it)
+
+
+def _state(model: torch.nn.Module) -> dict[str, torch.Tensor]:
+    return {k: v.clone() for k, v in model.state_dict().items()}
+
+
+def test_early_stopping_keeps_the_starting_weights_when_no_epoch_beats_them() -> None:
+    torch.manual_seed(0)
+    model = UnifiedMotionModel(preset("tiny"))
+    start = _state(model)
+    train, val = loaders()
+    cfg = TrainConfig.early_stopping(epochs=3, lr=3e-3, patience=0)
+    result = fit(model, finetune_steps(model, "pred"), train, val, cfg, score=_scripted([1.0, 1.2, 1.1, 1.3]))
+    assert result.kept_start and result.best_epoch == -1 and len(result.history) == 3
+    assert result.best is result.start and "kept them" in result.describe()
+    for k, v in model.state_dict().items():
+        torch.testing.assert_close(v, start[k], atol=0.0, rtol=0.0, msg=k)
+
+
+def test_early_stopping_stops_after_patience_and_keeps_the_best_epoch() -> None:
+    train, val = loaders()
+    torch.manual_seed(0)
+    model = UnifiedMotionModel(preset("tiny"))
+    cfg = TrainConfig.early_stopping(epochs=6, lr=3e-3, patience=2)
+    result = fit(model, finetune_steps(model, "pred"), train, val, cfg,
+                 score=_scripted([1.0, 1.2, 0.9, 1.0, 0.95, 0.5, 0.1]))
+    # epoch 2 (index 1) is best; epochs 3 and 4 do not improve -> stop before epoch 5
+    assert result.best_epoch == 1 and len(result.history) == 4 and result.stopped_early
+    assert not result.kept_start and "kept epoch 2" in result.describe()
+    torch.manual_seed(0)
+    twin = UnifiedMotionModel(preset("tiny"))  # an independent run of exactly two epochs, last kept
+    fit(twin, finetune_steps(twin, "pred"), train, val, TrainConfig(epochs=2, lr=3e-3, lr_drop_at=1.0, keep_best=False))
+    for (k, v), w in zip(model.state_dict().items(), twin.state_dict().values()):
+        torch.testing.assert_close(v, w, atol=0.0, rtol=0.0, msg=k)
+
+
+def test_patience_must_not_be_negative() -> None:
+    with pytest.raises(ParameterError, match="patience"):
+        TrainConfig(patience=-1)

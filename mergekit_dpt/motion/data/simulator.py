@@ -7,18 +7,30 @@ track never jumps). Each agent is pulled towards its goal at its preferred speed
 ``relax``), pushed away from the others by an exponential, field-of-view weighted repulsion (Helbing
 & Molnar 1995) and, with ``walls``, off the two long walls of a corridor (then people enter at its
 two open ends only: a bidirectional flow; without walls, flows cross from all four edges). Pairs of
-pedestrians walk together (shared goal, a spring that keeps them close). Agent 0 is the robot,
-steered by the same model at its own speed: its future is the expert plan.
+pedestrians walk together (shared goal, a spring that keeps them close). Agent 0 is the robot; its
+future is the expert plan. Two regimes (:data:`PRESETS`):
+
+* ``social`` (the defaults of :class:`CrowdSimConfig`): the robot is steered by the pedestrians'
+  social-force model at its own preferred speed, and people treat it as one of them;
+* ``robot``: the robot has a controller of its own (:mod:`mergekit_dpt.motion.data.robot`: goal-directed,
+  a trapezoidal speed profile, time-to-collision avoidance with a clearance it keeps, no cohesion, no
+  random force), and people react to it differently: a ``yield_fraction`` of them are pushed away from
+  it more strongly and further (anisotropically, mostly when it is ahead) and slow down when it comes
+  towards them; the others treat it as a pedestrian.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 
 from mergekit_dpt.errors import ParameterError
+from mergekit_dpt.motion.data.robot import robot_acceleration
 from mergekit_dpt.motion.data.samples import OBS_LEN, SEQ_LEN, MotionSamples, concat
+
+ROBOT_POLICIES = ("social", "ttc")
 
 
 @dataclass(frozen=True)
@@ -46,8 +58,34 @@ class CrowdSimConfig:
     noise: float = 0.1  # std of a random force (m/s^2)
     goal_tolerance: float = 0.5  # a goal counts as reached within this distance (m)
     stride: int = 2  # steps between the starts of consecutive sample windows
+    # the robot's controller -------------------------------------------------------------------------------
+    robot_policy: str = "social"  # "social": the pedestrians' model; "ttc": its own controller (module robot)
+    robot_max_accel: float = 1.0  # ttc: acceleration / braking limit and speed profile (m/s^2; service robots
+    #   such as JackRabbot or a Pepper stay within about 0.5-1.5)
+    robot_relax: float = 0.3  # ttc: time to reach the chosen velocity (s)
+    robot_clearance: float = 0.4  # ttc: free gap it keeps between its body and a person's (m)
+    robot_horizon: float = 3.0  # ttc: time-to-collision horizon tau (s; ORCA's tau, van den Berg et al. 2011)
+    robot_ttc_weight: float = 2.0  # ttc: weight of the collision cost against leaving the preferred velocity
+    robot_headings: int = 16  # ttc: candidate headings (x 3 speeds, + standing still)
+    robot_max_turn: float = 180.0  # ttc: candidate headings lie within this angle of the goal direction (deg)
+    # how pedestrians react to the robot ---------------------------------------------------------------------
+    yield_fraction: float = 0.0  # share of pedestrians who give the robot way (the others treat it as a person)
+    robot_repulsion: float = 2.1  # yielders: strength of the robot's repulsion (m/s^2)
+    robot_repulsion_range: float = 0.3  # yielders: its length scale (m; people keep more room from robots,
+    #   e.g. Pacchierotti et al. 2006 measured passing distances of 0.4-1 m)
+    robot_fov_weight: float = 0.35  # yielders: weight of a robot behind them, relative to 1 ahead (anisotropy)
+    yield_distance: float = 3.0  # yielders slow down when the robot is ahead and closer than this (m)
+    yield_slowdown: float = 0.5  # ... to this share of their preferred speed
 
     def __post_init__(self) -> None:
+        if self.robot_policy not in ROBOT_POLICIES:
+            raise ParameterError(f"robot_policy={self.robot_policy!r}: choose one of {ROBOT_POLICIES}")
+        if not 0.0 <= self.yield_fraction <= 1.0 or not 0.0 < self.yield_slowdown <= 1.0:
+            raise ParameterError("yield_fraction must lie in [0, 1] and yield_slowdown in (0, 1]")
+        if min(self.robot_max_accel, self.robot_relax, self.robot_horizon, self.robot_repulsion_range) <= 0 \
+                or self.robot_headings < 1 or self.robot_clearance < 0:
+            raise ParameterError("robot_max_accel, robot_relax, robot_horizon and robot_repulsion_range must be "
+                                 "positive, robot_headings >= 1 and robot_clearance >= 0")
         if self.n_pedestrians < 1 or self.steps < SEQ_LEN or self.substeps < 1 or self.stride < 1:
             raise ParameterError(
                 f"simulator needs n_pedestrians >= 1, steps >= {SEQ_LEN}, substeps >= 1, stride >= 1"
@@ -60,6 +98,23 @@ class CrowdSimConfig:
     @property
     def windows_per_episode(self) -> int:
         return (self.steps - SEQ_LEN) // self.stride + 1
+
+
+PRESETS: dict[str, CrowdSimConfig] = {
+    "social": CrowdSimConfig(),  # the robot is one more social-force walker (the behaviour before issue 17)
+    "robot": CrowdSimConfig(  # a slow robot with its own controller, most people give it way: chosen among
+        #   candidates written down before any run, on the validation split (issue 17)
+        robot_policy="ttc", robot_speed=0.6, robot_max_accel=0.5, robot_clearance=0.6, robot_horizon=4.0,
+        yield_fraction=0.8, robot_repulsion=6.0, robot_repulsion_range=0.8, robot_fov_weight=0.1,
+        yield_slowdown=0.3),
+}
+
+
+def sim_preset(name: str, **changes: Any) -> CrowdSimConfig:
+    """The simulator preset ``name`` (one of :data:`PRESETS`) with ``changes`` applied."""
+    if name not in PRESETS:
+        raise ParameterError(f"unknown simulator preset {name!r}; choose one of {sorted(PRESETS)}")
+    return replace(PRESETS[name], **changes)
 
 
 class _Crowd:
@@ -75,6 +130,9 @@ class _Crowd:
             a, b = 1 + 2 * k, 2 + 2 * k
             self.leader[b], self.partner[a], self.partner[b] = a, b, a
         self.follower = self.leader != np.arange(M)
+        self.yields = np.zeros((E, M), bool)  # (E, M): gives the robot way (no draw without yielders)
+        if cfg.yield_fraction > 0:
+            self.yields[:, 1:] = rng.random((E, M - 1)) < cfg.yield_fraction
         speed = rng.normal(cfg.ped_speed, cfg.ped_speed_std, (E, M)).clip(0.5, 2.0)
         speed[:, 0] = cfg.robot_speed
         self.v0 = speed[:, self.leader]  # a pair walks at its leader's speed
@@ -125,7 +183,11 @@ class _Crowd:
             heading = (goal - start) / np.linalg.norm(goal - start, axis=-1, keepdims=True)
             self.vel = np.where(done[..., None], self.v0[..., None] * heading, self.vel)
             self.gen += done
-        self.vel = self.vel + h * self._forces()
+        force = self._forces()
+        if cfg.robot_policy == "ttc":
+            force[:, 0] = self._add_walls(robot_acceleration(cfg, self.pos, self.vel, self.goal[:, 0])[:, None],
+                                          self.pos[:, :1])[:, 0]
+        self.vel = self.vel + h * force
         speed = np.linalg.norm(self.vel, axis=-1, keepdims=True)
         cap = 1.3 * self.v0[..., None]
         self.vel = np.where(speed > cap, self.vel * cap / np.maximum(speed, 1e-9), self.vel)
@@ -135,7 +197,7 @@ class _Crowd:
         cfg, p = self.cfg, self.pos
         to_goal = self.goal - p
         e = to_goal / np.maximum(np.linalg.norm(to_goal, axis=-1, keepdims=True), 1e-6)  # (E, M, 2)
-        force = (self.v0[..., None] * e - self.vel) / cfg.relax
+        force = (self._desired_speed(e)[..., None] * e - self.vel) / cfg.relax
         diff = p[:, :, None] - p[:, None]  # (E, M, M, 2): from agent j to agent i
         dist = np.linalg.norm(diff, axis=-1)  # (E, M, M)
         np.einsum("eii->ei", dist)[:] = np.inf  # no self-interaction
@@ -143,16 +205,43 @@ class _Crowd:
         mag = cfg.repulsion * np.exp((2 * cfg.agent_radius - dist) / cfg.repulsion_range)
         cos_phi = -np.einsum("eijc,eic->eij", n, e)  # 1 when j lies straight ahead of i
         w = cfg.fov_weight + (1 - cfg.fov_weight) * (1 + cos_phi) / 2
+        if self.yields.any():  # yielders feel the robot (column 0) with its own strength, range and anisotropy
+            d0 = dist[:, :, 0]
+            mag_r = cfg.robot_repulsion * np.exp((2 * cfg.agent_radius - d0) / cfg.robot_repulsion_range)
+            w_r = cfg.robot_fov_weight + (1 - cfg.robot_fov_weight) * (1 + cos_phi[:, :, 0]) / 2
+            mag[:, :, 0] = np.where(self.yields, mag_r, mag[:, :, 0])
+            w[:, :, 0] = np.where(self.yields, w_r, w[:, :, 0])
         force += np.einsum("eij,eijc->eic", mag * w, n)
-        if cfg.walls:  # the walls at y = +-room/2 push towards the centre line
-            for sign in (-1.0, 1.0):
-                gap = np.maximum(cfg.room / 2 - sign * p[..., 1], 1e-3)  # (E, M)
-                force[..., 1] -= sign * cfg.wall_repulsion * np.exp((cfg.agent_radius - gap) / cfg.wall_range)
+        self._add_walls(force, p)
         to_partner = p[:, self.partner] - p  # zero for single walkers
         d = np.linalg.norm(to_partner, axis=-1, keepdims=True)
         stretch = np.maximum(d - cfg.pair_distance, 0.0)
         force += cfg.cohesion * stretch * to_partner / np.maximum(d, 1e-6)
-        return np.asarray(force + self.rng.normal(0.0, cfg.noise, p.shape))
+        noise = self.rng.normal(0.0, cfg.noise, p.shape)
+        if cfg.robot_policy == "ttc":
+            noise[:, 0] = 0.0  # the robot's own controller replaces row 0 (no random force)
+        return np.asarray(force + noise)
+
+    def _add_walls(self, force: np.ndarray, p: np.ndarray) -> np.ndarray:
+        """Adds to ``force`` (E, m, 2), in place, the push of the walls at y = +-room/2 on agents at ``p``."""
+        cfg = self.cfg
+        if cfg.walls:  # the walls at y = +-room/2 push towards the centre line
+            for sign in (-1.0, 1.0):
+                gap = np.maximum(cfg.room / 2 - sign * p[..., 1], 1e-3)  # (E, m)
+                force[..., 1] -= sign * cfg.wall_repulsion * np.exp((cfg.agent_radius - gap) / cfg.wall_range)
+        return force
+
+    def _desired_speed(self, e: np.ndarray) -> np.ndarray:
+        """(E, M): the preferred speed, lowered for yielders with the robot ahead and coming closer."""
+        if not self.yields.any():
+            return self.v0
+        cfg = self.cfg
+        rel = self.pos[:, :1] - self.pos  # (E, M, 2): towards the robot
+        d = np.linalg.norm(rel, axis=-1)
+        ahead = np.einsum("emc,emc->em", rel, e) > 0.5 * d  # within 60 degrees of the heading
+        closing = np.einsum("emc,emc->em", rel, self.vel - self.vel[:, :1]) > 0
+        slow = self.yields & ahead & closing & (d < cfg.yield_distance)
+        return np.asarray(np.where(slow, cfg.yield_slowdown * self.v0, self.v0))
 
 
 def simulate(cfg: CrowdSimConfig, n_episodes: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:

@@ -23,12 +23,12 @@ import numpy as np
 from mergekit_dpt.errors import DataError, OutputError
 from mergekit_dpt.motion.data import eth_ucy, ndjson, protocols
 from mergekit_dpt.motion.data.samples import MotionLoader, MotionSamples
-from mergekit_dpt.motion.data.simulator import CrowdSimConfig, simulate_samples
+from mergekit_dpt.motion.data.simulator import PRESETS, CrowdSimConfig, sim_preset, simulate_samples
 
 KINDS = ("synthetic", "eth_ucy", "jrdb", "jta")
 SPLITS = ("train", "val", "test")
 BUILDER_VERSION = 2  # bump when a builder's output changes: old cache entries are then ignored
-SYNTHETIC_OPTIONS = {"n": int, "peds": int, "walls": int, "seed": int}
+SYNTHETIC_OPTIONS: dict[str, Any] = {"n": int, "peds": int, "walls": int, "seed": int, "sim": str}
 MAX_NEIGHBOURS = 16  # the default neighbour slots per sample
 
 
@@ -45,12 +45,15 @@ class DataSpec:
     peds: int = 16  # synthetic: pedestrians in the area (besides the robot)
     walls: bool = True  # synthetic: the room's walls repel
     seed: int = 0  # synthetic: the simulator's seed
+    sim: str = "social"  # synthetic: the simulator preset (simulator.PRESETS: social, robot)
     protocol: str = protocols.DEFAULT_PROTOCOL  # jrdb/jta: "dpt" (ours) or "social-transmotion" (the paper's)
 
     def __post_init__(self) -> None:
         if self.stride < 1 or self.max_neighbours < 0 or self.n < 10 or self.peds < 1 or not self.radius >= 0:
             raise DataError(f"bad data options in {self}: stride >= 1, max_neighbours >= 0, radius >= 0, n >= 10, "
                             "peds >= 1")
+        if self.sim not in PRESETS:
+            raise DataError(f"synthetic sim={self.sim!r} is no simulator preset; choose one of {sorted(PRESETS)}")
         rule = protocols.protocol(self.protocol)
         if self.protocol != protocols.DEFAULT_PROTOCOL and self.kind not in ndjson.FORMATS:
             raise DataError(f"--protocol {self.protocol} reproduces Social-Transmotion's JRDB / JTA loader; "
@@ -92,7 +95,8 @@ class DataSpec:
 
     def describe(self) -> str:
         if self.kind == "synthetic":
-            return f"synthetic:n={self.n},peds={self.peds},walls={int(self.walls)},seed={self.seed}"
+            sim = f",sim={self.sim}" if self.sim != "social" else ""
+            return f"synthetic:n={self.n},peds={self.peds},walls={int(self.walls)},seed={self.seed}{sim}"
         fold = f" fold={self.fold}" if self.fold else ""
         protocol = f" protocol={self.protocol}" if self.protocol != protocols.DEFAULT_PROTOCOL else ""
         return f"{self.kind}:{self.path}{fold}{protocol}"
@@ -145,6 +149,8 @@ def _synthetic_options(rest: str) -> dict[str, Any]:
             out[key] = SYNTHETIC_OPTIONS[key](value)
         except ValueError as exc:
             raise DataError(f"synthetic option {key}={value!r} is not an integer") from exc
+    if out.get("sim", "social") not in PRESETS:
+        raise DataError(f"synthetic option sim={out['sim']!r}: choose one of {sorted(PRESETS)}")
     if "walls" in out:
         out["walls"] = bool(out["walls"])
     return out
@@ -216,9 +222,14 @@ def _write_cache(splits: dict[str, MotionSamples], paths: dict[str, Path], cache
                           "--cache-dir with a writable folder, or --no-cache") from None
 
 
+def sim_config(spec: DataSpec) -> CrowdSimConfig:
+    """The simulator settings of a synthetic spec: its preset with its pedestrian count and walls."""
+    return sim_preset(spec.sim, n_pedestrians=spec.peds, walls=spec.walls)
+
+
 def _build(spec: DataSpec) -> dict[str, MotionSamples]:
     if spec.kind == "synthetic":
-        cfg = CrowdSimConfig(n_pedestrians=spec.peds, walls=spec.walls)
+        cfg = sim_config(spec)
         sizes = {"train": spec.n - 2 * (spec.n // 10), "val": spec.n // 10, "test": spec.n // 10}
         return {
             s: simulate_samples(sizes[s], _split_seed(spec.seed, i), cfg, spec.radius, spec.max_neighbours)
