@@ -5,6 +5,11 @@ ascending (ties by position), give rank r of n the keep-probability
 p = density - epsilon + 2 epsilon (r - 1) / (n - 1), keep each entry with its probability (a seeded
 generator) and divide it by p (``rescale``). Then elect the sign of sum_t w_t delta~_t (a zero sum
 counts as +), average the agreeing entries weighted by w_t, and scale by lambda.
+
+mergekit's ``della`` / ``della_linear`` (reached through parameters, the YAML reader sets them):
+``rescale_to=l1`` scales the kept entries of the tensor back to its L1 norm instead of dividing each
+by its probability; ``consensus=false`` adds the weighted deltas without a sign election;
+``normalize=false`` sums instead of averaging.
 """
 
 from __future__ import annotations
@@ -19,7 +24,7 @@ from mergekit_dpt.merge import steps
 from mergekit_dpt.merge.context import TaskTensor, TensorStats
 from mergekit_dpt.merge.methods.ties import elect_and_merge
 from mergekit_dpt.merge.params import PerTask, param, task_value
-from mergekit_dpt.merge.registry import MethodSpec
+from mergekit_dpt.merge.spec import MethodSpec
 
 
 @dataclass(frozen=True)
@@ -31,6 +36,10 @@ class DellaParams:
         high=1, high_open=True, per_task=True)
     rescale: bool = param(True, "divide each kept entry by its keep probability")
     lam: float = param(1.1, "scaling coefficient lambda (README run: 1.1)", name="lambda")
+    rescale_to: str = param("probability", "with rescale: divide by each keep probability, or restore the "
+        "tensor's L1 norm (mergekit)", choices=("probability", "l1"))
+    consensus: bool = param(True, "elect the sign of the weighted sum (false: mergekit della_linear)")
+    normalize: bool = param(True, "divide by the summed weights (of the agreeing tasks with consensus)")
 
     def __post_init__(self) -> None:
         densities, epsilons = _tuple(self.density), _tuple(self.epsilon)
@@ -52,17 +61,24 @@ def della_prepare(delta: torch.Tensor, task: TaskTensor, p: DellaParams) -> torc
     density, epsilon = task_value(p.density, task.task), task_value(p.epsilon, task.task)
     rows = delta.view(-1, task.shape[-1])
     draws = torch.rand(rows.shape, generator=task.generator("della"), dtype=delta.dtype)
+    l1 = p.rescale and p.rescale_to == "l1"
+    before = float(delta.abs().sum()) if l1 else 0.0
     for block, uniform in zip(steps.row_blocks(rows), steps.row_blocks(draws)):
         probs = steps.della_probabilities(block, density, epsilon)
-        kept = block / probs if p.rescale else block
+        kept = block / probs if p.rescale and not l1 else block
         block.copy_(steps.trim(kept, uniform < probs))
+    after = float(delta.abs().sum()) if l1 else 0.0
+    if l1 and before >= 1e-7 and after >= 1e-7:
+        delta.mul_(before / after)
     return delta
 
 
 def della_combine(base: torch.Tensor | None, deltas: Sequence[torch.Tensor], weights: tuple[float, ...],
                   p: DellaParams, stats: TensorStats) -> torch.Tensor:
     """Sign election (a zero sum counts as +) and the weighted mean of the agreeing pruned entries."""
-    return elect_and_merge(deltas, weights, 1.0, "mean") * p.lam
+    if not p.consensus:
+        return steps.task_sum(deltas, weights, p.lam, p.normalize)
+    return elect_and_merge(deltas, weights, 1.0, "mean" if p.normalize else "sum") * p.lam
 
 
 DELLA = MethodSpec(
