@@ -4,6 +4,7 @@
 #   bash benchmarks/gpu_check.sh            # from the repository root, with the venv active or at .venv
 #
 # 1. tests/dpt/test_gpu.py (DPT trainer and exact top-K on cuda; skipped without CUDA)
+#    and tests/test_gpu_paths.py (merge/analyze --device cuda against the CPU, every method)
 # 2. the paper-config motion model on cuda: training throughput (pretraining, batch 64) and batch-1
 #    latency (the paper: 10.4 ms, 1.65 GFLOPs on an RTX 3090)
 # 3. DPT step time on cuda (bench_dpt.py's model, default size)
@@ -21,6 +22,8 @@ PY
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > "$OUT/gpu.txt" || true
 
 timeout 150 python -m pytest tests/dpt/test_gpu.py -q -rs -p no:cacheprovider | tee "$OUT/tests.txt"
+timeout 150 python -m pytest tests/test_gpu_paths.py -q -rs -p no:cacheprovider | tee "$OUT/tests_paths.txt" \
+  || echo "gpu_check: tests/test_gpu_paths.py failed (see $OUT/tests_paths.txt)"
 
 timeout 150 python - <<'PY'
 import json, os, statistics, time, torch

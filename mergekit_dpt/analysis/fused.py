@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from mergekit_dpt.analysis.overlap import Progress, _Counts, _Work
+from mergekit_dpt.analysis.overlap import Progress, Tally, _Counts, _Work
 from mergekit_dpt.select import (
     RADIX_BITS,
     BucketRank,
@@ -116,6 +116,7 @@ def fused_counts(
     plans, kdtypes = [], []
     for src in sources:
         hists, kdtype = top_histograms(src, scope_of)
+        hists = {scope: h.cpu() for scope, h in hists.items()}  # counted on the values' device
         plan = plan_task(hists, sizes, percents, rule, zeros_active)
         if plan is None:
             return None
@@ -135,52 +136,57 @@ def _count_pass(sources: Sequence[TensorSource], names: Sequence[str], group_of:
     pairs = list(itertools.combinations(range(num_tasks), 2))
     counts = _Counts({}, [np.zeros((len(pairs), code_base * code_base * 2), np.int64)], {},
                      np.zeros((num_tasks, num_tasks)))
-    aside, work = _Aside(), _Work()
+    aside, work, tally = _Aside(), _Work(), Tally()
     shift = key_bits(kdtype) - RADIX_BITS
+    luts: dict[tuple[int, int], torch.Tensor] = {}  # the plans' tables on the values' device
     for index, name in enumerate(names):
         values = [src.values(name).reshape(-1) for src in sources]
         n, scope, group = values[0].numel(), scope_of[name], group_of[name]
+        work.device = values[0].device
         keys = [magnitude_keys(v, kdtype, out=work.get(f"keys{t}", n, kdtype)) for t, v in enumerate(values)]
         codes = []
         for t in range(num_tasks):
             top = torch.bitwise_right_shift(keys[t], shift, out=work.get("top", n, kdtype))
-            codes.append(torch.index_select(plans[t].luts[scope], 0, top, out=work.get(f"code{t}", n, torch.uint8)))
+            if (t, scope) not in luts:
+                luts[(t, scope)] = plans[t].luts[scope].to(work.device)
+            codes.append(torch.index_select(luts[(t, scope)], 0, top, out=work.get(f"code{t}", n, torch.uint8)))
         negative = [torch.lt(v, 0, out=work.get(f"neg{t}", n, torch.bool)) for t, v in enumerate(values)]
         counts.sizes[group] = counts.sizes.get(group, 0) + n
         joint = counts.joint.setdefault(group, [np.zeros(code_base**num_tasks, np.int64)])
         for p, (a, b) in enumerate(pairs):
             same = torch.eq(negative[a], negative[b], out=work.get("same", n, torch.bool))
             hist = _code_pair_hist(codes[a], codes[b], same, code_base, work)
-            counts.pairs[0][p] += hist
+            tally.add(counts.pairs[0], p, hist)
             if num_tasks == 2:
-                joint[0] += hist.reshape(code_base * code_base, 2).sum(axis=1)
+                tally.add(joint[0], (), hist.reshape(code_base * code_base, 2).sum(1))
         if num_tasks > 2:
-            joint[0] += _code_joint_hist(codes, code_base)
+            tally.add(joint[0], (), _code_joint_hist(codes, code_base))
         _set_aside(aside, index, name, group, codes, keys, negative, work)
         for a in range(num_tasks):
             for b in range(a, num_tasks):
-                counts.dots[a, b] += float(torch.dot(values[a], values[b]))
+                tally.add(counts.dots, (a, b), torch.dot(values[a], values[b]))
         if progress is not None:
             progress("count", index + 1, len(names))
+    tally.flush()
     return counts, aside
 
 
-def _code_pair_hist(a: torch.Tensor, b: torch.Tensor, same: torch.Tensor, base: int, work: _Work) -> np.ndarray:
+def _code_pair_hist(a: torch.Tensor, b: torch.Tensor, same: torch.Tensor, base: int, work: _Work) -> torch.Tensor:
     dtype = torch.uint8 if base * base * 2 <= 256 else torch.int64
     index = work.get("pair", a.numel(), dtype)
     torch.mul(a if dtype == torch.uint8 else a.to(dtype), base, out=index)
     index += b
     index *= 2
     index += same
-    return torch.bincount(index, minlength=base * base * 2).numpy()
+    return torch.bincount(index, minlength=base * base * 2)
 
 
-def _code_joint_hist(codes: Sequence[torch.Tensor], base: int) -> np.ndarray:
-    index = torch.zeros(codes[0].shape, dtype=torch.int64)
+def _code_joint_hist(codes: Sequence[torch.Tensor], base: int) -> torch.Tensor:
+    index = torch.zeros(codes[0].shape, dtype=torch.int64, device=codes[0].device)
     for code in codes:
         index *= base
         index += code
-    return torch.bincount(index, minlength=base ** len(codes)).numpy()
+    return torch.bincount(index, minlength=base ** len(codes))
 
 
 def _set_aside(aside: _Aside, index: int, name: str, group: str, codes: Sequence[torch.Tensor],
@@ -193,11 +199,11 @@ def _set_aside(aside: _Aside, index: int, name: str, group: str, codes: Sequence
     where = torch.nonzero(flag).reshape(-1)
     if where.numel() == 0:
         return
-    aside.tensor.append(index)
-    aside.position.append(where)
-    aside.keys.append([k[where] for k in keys])
-    aside.codes.append([c[where] for c in codes])
-    aside.negative.append([g[where] for g in negative])
+    aside.tensor.append(index)  # the few set-aside coordinates are resolved on the CPU (no copy there)
+    aside.position.append(where.cpu())
+    aside.keys.append([k[where].cpu() for k in keys])
+    aside.codes.append([c[where].cpu() for c in codes])
+    aside.negative.append([g[where].cpu() for g in negative])
     aside.group.append(group)
 
 

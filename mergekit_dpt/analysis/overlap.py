@@ -14,12 +14,13 @@ import itertools
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
 
 from mergekit_dpt.analysis.report import GroupCounts, KResult, PairCounts
-from mergekit_dpt.buffers import Buffers
+from mergekit_dpt.devices import DeviceBuffers, is_cpu
 from mergekit_dpt.errors import ParameterError
 from mergekit_dpt.select import (
     MappingSource,
@@ -84,7 +85,36 @@ def thresholds_for(
     return out
 
 
-_Work = Buffers  # per-task scratch buffers reused across tensors
+_Work = DeviceBuffers  # per-task scratch buffers reused across tensors (on the device of the values)
+
+
+class Tally:
+    """Adds per-tensor histograms and dot products into the numpy counts.
+
+    A CPU tensor is added at once (today's arithmetic); a device tensor is summed on its device
+    (integers: exact; dot products: in float64, as the CPU path adds them) and brought to the CPU
+    once, by :meth:`flush`, so a pass makes no host sync per histogram.
+    """
+
+    def __init__(self) -> None:
+        self._pending: dict[tuple[int, Any], tuple[np.ndarray, Any, torch.Tensor]] = {}
+
+    def add(self, array: np.ndarray, index: Any, value: torch.Tensor) -> None:
+        """``array[index] += value``, now (CPU) or at :meth:`flush` (another device)."""
+        if is_cpu(value.device):
+            array[index] += float(value) if value.is_floating_point() else value.numpy()
+            return
+        key = (id(array), index)
+        if key in self._pending:
+            self._pending[key][2].add_(value)
+        else:
+            wide = value.to(torch.float64 if value.is_floating_point() else torch.int64, copy=True)
+            self._pending[key] = (array, index, wide)
+
+    def flush(self) -> None:
+        for array, index, value in self._pending.values():
+            array[index] += value.cpu().numpy()
+        self._pending.clear()
 
 
 def count_masks(
@@ -104,10 +134,11 @@ def count_masks(
     pairs = list(itertools.combinations(range(num_tasks), 2))
     counts = _Counts({}, [np.zeros((len(pairs), (len(c) + 1) ** 2 * 2), np.int64) for c in chunks], {},
                      np.zeros((num_tasks, num_tasks)))
-    work = _Work()
+    work, tally = _Work(), Tally()
     for index, name in enumerate(names):
         values = [src.values(name).reshape(-1) for src in sources]
         n = values[0].numel()
+        work.device = values[0].device
         kdtype = key_dtype(v.dtype for v in values)
         keys = [magnitude_keys(v, kdtype, out=work.get(f"keys{t}", n, kdtype)) for t, v in enumerate(values)]
         sels = _selections_of(name, values, selections, scope_of, percents, rule)
@@ -122,16 +153,17 @@ def count_masks(
             for p, (a, b) in enumerate(pairs):
                 same = torch.eq(negative[a], negative[b], out=work.get("same", n, torch.bool))
                 hist = _pair_hist(levels[a], levels[b], same, base, work)
-                counts.pairs[c][p] += hist
+                tally.add(counts.pairs[c], p, hist)
                 if num_tasks == 2:
-                    joint[c] += hist.reshape(base * base, 2).sum(axis=1)
+                    tally.add(joint[c], (), hist.reshape(base * base, 2).sum(1))
             if num_tasks > 2:
-                joint[c] += _joint_hist(levels, base)
+                tally.add(joint[c], (), _joint_hist(levels, base))
         for a in range(num_tasks):
             for b in range(a, num_tasks):
-                counts.dots[a, b] += float(torch.dot(values[a], values[b]))
+                tally.add(counts.dots, (a, b), torch.dot(values[a], values[b]))
         if progress is not None:
             progress("count", index + 1, len(names))
+    tally.flush()
     return counts
 
 
@@ -168,15 +200,15 @@ def _levels(name: str, keys: torch.Tensor, sels: Sequence[Selection], work: _Wor
     return level
 
 
-def _joint_hist(levels: Sequence[torch.Tensor], base: int) -> np.ndarray:
-    index = torch.zeros(levels[0].shape, dtype=torch.int64)
+def _joint_hist(levels: Sequence[torch.Tensor], base: int) -> torch.Tensor:
+    index = torch.zeros(levels[0].shape, dtype=torch.int64, device=levels[0].device)
     for level in levels:  # task 0 is the most significant digit, so a C-order reshape gives axis t = task t
         index *= base
         index += level
-    return torch.bincount(index, minlength=base ** len(levels)).numpy()
+    return torch.bincount(index, minlength=base ** len(levels))
 
 
-def _pair_hist(a: torch.Tensor, b: torch.Tensor, same_sign: torch.Tensor, base: int, work: _Work) -> np.ndarray:
+def _pair_hist(a: torch.Tensor, b: torch.Tensor, same_sign: torch.Tensor, base: int, work: _Work) -> torch.Tensor:
     """Histogram of (level_a, level_b, same sign) in uint8 arithmetic when it fits (base <= 11)."""
     dtype = torch.uint8 if base * base * 2 <= 256 else torch.int64
     index = work.get("pair", a.numel(), dtype)
@@ -184,7 +216,7 @@ def _pair_hist(a: torch.Tensor, b: torch.Tensor, same_sign: torch.Tensor, base: 
     index += b
     index *= 2
     index += same_sign
-    return torch.bincount(index, minlength=base * base * 2).numpy()
+    return torch.bincount(index, minlength=base * base * 2)
 
 
 def group_counts(

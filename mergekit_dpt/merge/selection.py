@@ -46,7 +46,7 @@ def selection_mask(
     if selection.threshold_key is None:
         if eligible is not None and selection.keep_all:
             return eligible.reshape(-1).clone()
-        return torch.full((n,), selection.keep_all, dtype=torch.bool)
+        return torch.full((n,), selection.keep_all, dtype=torch.bool, device=values.device)
     pool = scratch if scratch is not None else Buffers()
     keys = magnitude_keys(values, selection.key_dtype, out=pool.get("mask_keys", n, selection.key_dtype))
     exclude_ineligible(keys, eligible)

@@ -24,6 +24,7 @@ from typing import TYPE_CHECKING, Any
 
 import torch
 
+from mergekit_dpt.devices import CPU, DeviceBuffers, is_cpu
 from mergekit_dpt.merge.context import TaskTensor
 from mergekit_dpt.merge.selection import chunk_name, chunk_slices
 from mergekit_dpt.select import (
@@ -177,8 +178,10 @@ class TaskChunkSource:
     is read once per pass and one task's delta is held at a time.
     """
 
-    def __init__(self, inputs: InputSet, prepare: Any, params: Any, seed: int, progress: Progress | None) -> None:
+    def __init__(self, inputs: InputSet, prepare: Any, params: Any, seed: int, progress: Progress | None,
+                 device: torch.device = CPU) -> None:
         self._inputs = inputs
+        self._device = DeviceBuffers(device)  # values and masks are uploaded there (nothing on the CPU)
         self._prepare = prepare
         self._params = params
         self._seed = seed
@@ -196,6 +199,7 @@ class TaskChunkSource:
         self._base: torch.Tensor | None = None
         self._delta: torch.Tensor | None = None
         self._masks: dict[tuple[int, str], torch.Tensor | None] = {}
+        self._device_mask: torch.Tensor | None = None
         self._buffers = Buffers()  # dropped with the source once the statistics are known
 
     def names(self) -> Sequence[str]:
@@ -242,13 +246,19 @@ class TaskChunkSource:
 
     def eligible(self, name: str) -> torch.Tensor | None:
         t, key, sl = self._index[name]
-        mask = self._mask(t, key)
+        mask = self._mask(t, key, on_device=True)
         return None if mask is None else mask[sl]
 
-    def _mask(self, t: int, key: str) -> torch.Tensor | None:
+    def _mask(self, t: int, key: str, on_device: bool = False) -> torch.Tensor | None:
         if (t, key) not in self._masks:
             self._masks = {(t, key): self._inputs.read_mask(t, key)}  # keep one tensor's masks
-        return self._masks[(t, key)]
+            self._device_mask = None
+        mask = self._masks[(t, key)]
+        if not on_device or mask is None or is_cpu(self._device.device):
+            return mask
+        if self._device_mask is None:
+            self._device_mask = self._device.upload("mask", mask)
+        return self._device_mask
 
     def _load(self, t: int, key: str) -> None:
         inputs = self._inputs
@@ -266,17 +276,22 @@ class TaskChunkSource:
         if self._prepare is not None:
             task = TaskTensor(key, t, inputs.shape(key), self._seed, mask)
             delta = self._prepare(delta, task, self._params).reshape(-1)
-        self._delta, self._loaded = delta, (t, key)
+        self._delta, self._loaded = self._device.upload("delta", delta), (t, key)
         if self._progress:
             self._progress(inputs.task_nbytes(t, key), 1)
 
 
 def global_selections(
     request: TopK, inputs: InputSet, prepare: Any, params: Any, seed: int, progress: Progress | None = None,
+    device: torch.device = CPU,
 ) -> list[Selection]:
-    """The global-scope selections of ``request`` (one per task) in shared streaming passes."""
+    """The global-scope selections of ``request`` (one per task) in shared streaming passes.
+
+    With a CUDA ``device`` each tensor's delta is uploaded once per pass and the histograms are
+    counted there; the selections are the CPU's exactly (integer keys and counts).
+    """
     n_scope = sum(inputs.numel(k) for k in inputs.keys)
-    source = TaskChunkSource(inputs, prepare, params, seed, progress)
+    source = TaskChunkSource(inputs, prepare, params, seed, progress, device)
     scope_of = {name: int(name.split("/", 1)[0]) for name in source.names()}
     eligible = source.eligible if inputs.has_masks else None
     sizes = scope_sizes(source, scope_of, eligible) if eligible is not None else {

@@ -149,7 +149,7 @@ def masked_sum(deltas: Sequence[torch.Tensor], masks: Sequence[torch.Tensor], we
 
 def stitch(deltas: Sequence[torch.Tensor], masks: Sequence[torch.Tensor], weights: Sequence[float]) -> torch.Tensor:
     """Localize-and-Stitch: sum_t (M_t / c) * w_t * delta_t with c = number of tasks claiming an entry."""
-    count = torch.zeros(deltas[0].shape, dtype=deltas[0].dtype)
+    count = torch.zeros(deltas[0].shape, dtype=deltas[0].dtype, device=deltas[0].device)
     for m in masks:
         count = count + m
     total = masked_sum(deltas, masks, weights)
@@ -174,7 +174,7 @@ def rank_window(values: torch.Tensor, drop_top: int, keep: int) -> torch.Tensor:
     """
     order = torch.argsort(values.abs(), dim=-1, descending=True, stable=True)
     rank = torch.empty_like(order)
-    positions = torch.arange(values.shape[-1]).expand_as(order)
+    positions = torch.arange(values.shape[-1], device=values.device).expand_as(order)
     rank.scatter_(-1, order, positions)
     return (rank >= drop_top) & (rank < drop_top + keep)
 
@@ -197,9 +197,9 @@ def della_probabilities(values: torch.Tensor, density: float, epsilon: float) ->
     n = values.shape[-1]
     order = torch.argsort(values.abs(), dim=-1, stable=True)
     rank = torch.empty_like(order)
-    rank.scatter_(-1, order, torch.arange(n).expand_as(order))
+    rank.scatter_(-1, order, torch.arange(n, device=values.device).expand_as(order))
     if n == 1:
-        return torch.full(values.shape, density, dtype=values.dtype)
+        return torch.full(values.shape, density, dtype=values.dtype, device=values.device)
     rho = rank.to(values.dtype) / (n - 1)
     return (density - epsilon) + 2 * epsilon * rho
 
@@ -213,7 +213,7 @@ def tall_masks(
 
 def consensus_mask(masks: Sequence[torch.Tensor], min_count: int) -> torch.Tensor:
     """Coordinates claimed by at least ``min_count`` of the masks (Consensus Merging)."""
-    count = torch.zeros(masks[0].shape, dtype=torch.int32)
+    count = torch.zeros(masks[0].shape, dtype=torch.int32, device=masks[0].device)
     for m in masks:
         count = count + m
     return count >= min_count

@@ -100,15 +100,15 @@ def _gather(source: TensorSource, names: Sequence[str], scopes: Mapping[str, int
             continue
         values = source.values(name)
         n = values.numel()
-        if buffer is None or buffer.numel() < n:
-            buffer = torch.empty(max(n, 1), dtype=kdtype)
+        if buffer is None or buffer.numel() < n or buffer.device != values.device:
+            buffer = torch.empty(max(n, 1), dtype=kdtype, device=values.device)
         keys = magnitude_keys(values, kdtype, out=buffer)
         mask = eligible_of(eligible, name)
         if mask is not None:
             exclude_ineligible(keys, mask)
         members = keys[keys >= floor[scope]]
         if members.numel():
-            out[scope].append((name, members))
+            out[scope].append((name, members.cpu()))  # few keys; resolved on the CPU (no copy there)
     return out
 
 

@@ -34,11 +34,11 @@ def bracket_selection(
 
     ``slices``/``names`` are the chunks the selection is addressed by (for exact-count tie quotas).
     None means "use the radix selector": the bracket missed, the threshold may be 0, or the tensor is
-    small or not float32.
+    small, not float32 or not on the CPU (the radix selector gives the same selection on any device).
     """
     n = values.numel()
     rank = requested_rank(k, n_eligible, rule)
-    if rank is None or n < MIN_NUMEL or values.dtype != torch.float32:
+    if rank is None or n < MIN_NUMEL or values.dtype != torch.float32 or values.device.type != "cpu":
         return None
     bounds = _bracket(values, rank, n)
     if bounds is None:

@@ -70,6 +70,15 @@ class _Workspace(Buffers):
     def __init__(self, kdtype: torch.dtype) -> None:
         super().__init__()
         self.kdtype = kdtype
+        self.device = torch.device("cpu")  # where the current tensor's keys live (set per tensor)
+
+    def get(self, name: str, n: int, dtype: torch.dtype) -> torch.Tensor:
+        if self.device.type == "cpu":
+            return super().get(name, n, dtype)
+        buf = self._bufs.get((name, dtype))
+        if buf is None or buf.numel() < n or buf.device != self.device:
+            buf = self._bufs[(name, dtype)] = torch.empty(max(n, 1), dtype=dtype, device=self.device)
+        return buf[:n]
 
 
 @lru_cache(maxsize=1)
@@ -80,7 +89,7 @@ def _pool() -> ThreadPoolExecutor:
 def bincount(index: torch.Tensor, bins: int) -> torch.Tensor:
     """``torch.bincount`` split over threads (it runs on one core; the GIL is released inside)."""
     workers = max(1, torch.get_num_threads())
-    if workers == 1 or index.numel() < _HIST_CHUNK:
+    if workers == 1 or index.numel() < _HIST_CHUNK or index.device.type != "cpu":
         return torch.bincount(index, minlength=bins)
     parts = index.tensor_split(workers)
     futures = [_pool().submit(torch.bincount, part, None, bins) for part in parts]
@@ -101,12 +110,14 @@ class _Histogram:
 
     def add(self, index: torch.Tensor) -> None:
         n = index.numel()
+        if self.counts.device != index.device:  # counted where the keys are (a GPU's histograms stay there)
+            self.counts = self.counts.to(index.device)
         if n >= _HIST_CHUNK:
             self.counts += bincount(index, self.bins)
             return
-        if self._pool is None or self._pool.dtype != index.dtype:
+        if self._pool is None or self._pool.dtype != index.dtype or self._pool.device != index.device:
             self.flush()
-            self._pool = torch.empty(_HIST_CHUNK, dtype=index.dtype)
+            self._pool = torch.empty(_HIST_CHUNK, dtype=index.dtype, device=index.device)
         if self._used + n > _HIST_CHUNK:
             self.flush()
         self._pool[self._used : self._used + n] = index
@@ -226,6 +237,7 @@ def _run_pass(
 
 def _keys_of(source: TensorSource, name: str, eligible: Eligibility, work: _Workspace) -> torch.Tensor:
     values = source.values(name)
+    work.device = values.device
     keys = magnitude_keys(values, work.kdtype, out=work.get("keys", values.numel(), work.kdtype))
     mask = eligible_of(eligible, name)
     if mask is not None:
@@ -270,7 +282,7 @@ def _narrow_tensor(
 
 def _descend(state: _State, counts: torch.Tensor, width: int, bits: int) -> None:
     """Move ``state`` into the bucket of its rank, given the bucket counts of the next bits."""
-    descending = counts.flip(0)
+    descending = counts.cpu().flip(0)  # one copy of a device histogram per descent (none on the CPU)
     cumulative = torch.cumsum(descending, 0)
     pos = int(torch.searchsorted(cumulative, torch.tensor([state.remaining]), right=False)[0])
     above = int(cumulative[pos - 1]) if pos > 0 else 0
@@ -279,7 +291,7 @@ def _descend(state: _State, counts: torch.Tensor, width: int, bits: int) -> None
     state.remaining -= above
     state.prefix = (state.prefix << width) | bucket
     state.decided += width
-    state.population = int(counts[bucket])
+    state.population = int(descending[pos])
     state.candidates, state.candidate_names = [], []
     if state.decided >= bits:
         per_tensor = {}
@@ -326,7 +338,7 @@ def top_histograms(
 
 def locate_rank(counts: torch.Tensor, rank: int) -> tuple[int, int, int]:
     """``(bucket, keys above it, rank within it)`` of the ``rank``-th largest key of a histogram."""
-    cumulative = torch.cumsum(counts.flip(0), 0)
+    cumulative = torch.cumsum(counts.cpu().flip(0), 0)
     pos = int(torch.searchsorted(cumulative, torch.tensor([rank]), right=False)[0])
     above = int(cumulative[pos - 1]) if pos > 0 else 0
     return counts.numel() - 1 - pos, above, rank - above

@@ -36,7 +36,7 @@ class Selection:
     def mask(self, name: str, values: torch.Tensor, eligible: torch.Tensor | None = None) -> torch.Tensor:
         """The bool mask (shape of ``values``) this selection keeps in tensor ``name``."""
         if self.keep_all or self.threshold_key is None:
-            full = torch.full(values.shape, self.keep_all, dtype=torch.bool)
+            full = torch.full(values.shape, self.keep_all, dtype=torch.bool, device=values.device)
             return full if eligible is None else full & eligible
         keys = magnitude_keys(values, self.key_dtype)
         if eligible is not None:
@@ -49,7 +49,7 @@ class Selection:
         ``out``: an optional bool buffer of ``keys.numel()`` elements to write the mask into.
         """
         if out is None:
-            out = torch.empty(keys.shape, dtype=torch.bool)
+            out = torch.empty(keys.shape, dtype=torch.bool, device=keys.device)
         if self.keep_all or self.threshold_key is None:
             return torch.ge(keys, 0, out=out) if self.keep_all else out.fill_(False)
         if self.rule is TieRule.STRICT_GT:

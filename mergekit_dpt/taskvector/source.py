@@ -8,6 +8,7 @@ from collections.abc import Sequence
 import torch
 
 from mergekit_dpt.checks import check_finite
+from mergekit_dpt.devices import CPU, DeviceBuffers
 from mergekit_dpt.taskvector.stores import Buffers, compute_dtype
 from mergekit_dpt.taskvector.vector import TaskVector
 
@@ -17,6 +18,8 @@ class VectorSource:
 
     ``values(name)`` returns a *borrowed* tensor (valid until the next call) computed in float32
     (float64 stays float64); single-difference vectors are read straight into reused buffers.
+    With a CUDA ``device`` the values are read and checked on the CPU, then copied into a reused
+    buffer on that device (on the CPU nothing is copied).
     """
 
     def __init__(
@@ -26,6 +29,7 @@ class VectorSource:
         *,
         label: str = "the task vector",
         finite: bool = True,
+        device: torch.device = CPU,
     ) -> None:
         self.vector = vector
         self.label = label
@@ -33,6 +37,7 @@ class VectorSource:
         self._finite = finite
         self._checked: set[str] = set()
         self._buffers = Buffers()
+        self._device = DeviceBuffers(device)
         self._dtypes = {n: vector.compute_dtype(n) for n in self._names}
 
     def names(self) -> Sequence[str]:
@@ -49,7 +54,7 @@ class VectorSource:
         if self._finite and name not in self._checked:
             check_finite(name, out, self.label)
             self._checked.add(name)
-        return out
+        return self._device.upload("values", out)
 
 
 __all__ = ["Buffers", "VectorSource", "check_finite", "compute_dtype"]
