@@ -198,7 +198,7 @@ def alignment(ws: Workspace, seeds: int) -> list[dict[str, float]]:
     out = []
     for seed in range(seeds):
         plain, _ = seed_materials(ws.work, seed)
-        report = analyze([plain.plan, plain.pred], base=plain.base, names=["plan", "pred"], k=[50.0],
+        report = analyze(plain.base, [plain.plan, plain.pred], names=["plan", "pred"], k=[50.0],
                          include=ENCODER_SCOPE)
         out.append({"cosine": report.cosine[0][1], "plan_norm": report.norms["plan"],
                     "pred_norm": report.norms["pred"], "coordinates": report.num_params})
@@ -238,7 +238,7 @@ def analysis_scope(ws: Workspace) -> dict[str, Any]:
 
     plain, dpt = seed_materials(ws.work)
     ks = list(ws.cfg.analysis_k)
-    return {f"{name}, encoder only": analyze([m.plan, m.pred], base=m.base, names=["plan", "pred"], k=ks,
+    return {f"{name}, encoder only": analyze(m.base, [m.plan, m.pred], names=["plan", "pred"], k=ks,
                                              include=ENCODER_SCOPE).to_json()
             for name, m in (("plain", plain), ("dpt", dpt))}
 

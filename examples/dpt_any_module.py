@@ -135,7 +135,7 @@ def sparse_merge(base: Path, materials: dict[str, Path], k: float) -> dict[str, 
 
 
 def overlap_curve(paths: dict[str, Path], base: Path, ks: tuple[float, ...]) -> dict[float, float]:
-    report = analyze([paths["a"], paths["b"]], base=base, k=ks, include=r"^trunk\.")
+    report = analyze(base, [paths["a"], paths["b"]], k=ks, include=r"^trunk\.")
     return {r.k: r.overlap_percent for r in report.results}
 
 

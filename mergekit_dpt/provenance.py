@@ -58,3 +58,14 @@ def read_provenance(meta: Mapping[str, str]) -> dict[str, Any] | None:
     except (json.JSONDecodeError, RecursionError):  # metadata is untrusted text
         return None
     return value if isinstance(value, dict) else None
+
+
+def base_identity(reader: Any) -> dict[str, Any]:
+    """What a task-vector file records about its base, to recognise it later."""
+    return {
+        "path": str(reader.path),
+        "name": os.path.basename(os.fspath(reader.path)),
+        "num_params": reader.num_params(),
+        "header_sha256": reader.header_sha256(),
+        "fingerprint": reader.fingerprint(),
+    }

@@ -16,16 +16,18 @@ def write(path: Path, tensors: dict[str, torch.Tensor], metadata: dict[str, str]
     return path
 
 
-def random_model(seed: int, shapes: dict[str, tuple[int, ...]] | None = None) -> dict[str, torch.Tensor]:
+def random_model(seed: int, shapes: dict[str, tuple[int, ...]] | None = None, *, num_layers: int = 2,
+                 width: int = 16, embed_width: int = 8) -> dict[str, torch.Tensor]:
+    """A small seeded model: ``shapes``, or embeddings, ``num_layers`` blocks (attention and norm) and a head.
+
+    The one builder of the tests (``tests.merge.mergehelpers.random_model`` only changes the defaults)."""
     gen = torch.Generator().manual_seed(seed)
-    shapes = shapes or {
-        "embed.weight": (20, 8),
-        "layers.0.attn.weight": (16, 16),
-        "layers.0.norm.weight": (16,),
-        "layers.1.attn.weight": (16, 16),
-        "layers.1.norm.weight": (16,),
-        "head.weight": (4, 16),
-    }
+    if shapes is None:
+        shapes = {"embed.weight": (20, embed_width)}
+        for i in range(num_layers):
+            shapes[f"layers.{i}.attn.weight"] = (width, width)
+            shapes[f"layers.{i}.norm.weight"] = (width,)
+        shapes["head.weight"] = (4, width)
     return {k: torch.randn(s, generator=gen) for k, s in shapes.items()}
 
 

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
+
+import torch
 
 from mergekit_dpt.analysis.fused import fused_counts
 from mergekit_dpt.analysis.overlap import (
@@ -17,11 +20,13 @@ from mergekit_dpt.analysis.overlap import (
 )
 from mergekit_dpt.analysis.report import AnalysisReport
 from mergekit_dpt.checks import check_choice
+from mergekit_dpt.devices import parse_device
 from mergekit_dpt.errors import ParameterError, split_items
 from mergekit_dpt.groups import GroupRules, assign_groups
 from mergekit_dpt.select import TieRule, check_percent, scope_sizes
 from mergekit_dpt.taskvector import TaskVector
 from mergekit_dpt.taskvector.loading import PathLike, load_inputs, metadata_of
+from mergekit_dpt.taskvector.options import InputOptions, resolve
 from mergekit_dpt.taskvector.source import VectorSource
 
 DEFAULT_K = (1.0, 10.0, 25.0, 50.0)
@@ -46,9 +51,9 @@ def parse_k_list(values: str | Sequence[float]) -> list[float]:
 
 
 def analyze(
+    base: PathLike | None,
     inputs: Sequence[PathLike | TaskVector],
     *,
-    base: PathLike | None = None,
     names: Sequence[str] | None = None,
     k: Sequence[float] | str = DEFAULT_K,
     scope: str = "global",
@@ -62,16 +67,30 @@ def analyze(
     progress: Progress | None = None,
     method: str = "auto",
     count_zeros: bool = False,
+    options: InputOptions | None = None,
+    device: str | torch.device | None = None,
 ) -> AnalysisReport:
-    """Skill-conflict analysis of two or more task vectors (or fine-tuned checkpoints with ``base``).
+    """Skill-conflict analysis of two or more task vectors (or fine-tuned checkpoints of ``base``).
+
+    The arguments come in the order of :func:`mergekit_dpt.merge.merge` and ``extract``: the base
+    (None for task vectors), then the inputs.
 
     Returns an :class:`~mergekit_dpt.analysis.report.AnalysisReport` with Overlap(K) for every K,
     per-group category counts, pairwise overlaps with sign agreement, and cosine similarities.
     ``method``: ``"auto"`` (two streaming passes when the threshold buckets are small, else three),
     ``"fused"`` or ``"three_pass"`` (the results are identical). A coordinate a task left at exactly
     zero is never active unless ``count_zeros`` (so a mask may hold fewer than k coordinates when K
-    exceeds the task's non-zero share, as for DPT materials).
+    exceeds the task's non-zero share, as for DPT materials). ``options``: the input options as one
+    :class:`~mergekit_dpt.taskvector.options.InputOptions` (as the CLI builds it), instead of the keywords.
+    ``device``: where the keys, masks and histograms are computed, ``cpu`` (default), ``cuda`` or
+    ``cuda:N``; every count and threshold is the CPU's exactly, cosines and norms agree within 1e-6.
     """
+    opts = resolve(options, base=base, names=names, include=include, exclude=exclude, allow_missing=allow_missing,
+                   allow_nonfinite=allow_nonfinite, task_vectors=task_vectors, progress=progress)
+    if isinstance(inputs, (str, os.PathLike)) or (base is not None and not isinstance(base, (str, os.PathLike))
+                                                     and isinstance(base, Sequence)):
+        raise ParameterError("analyze(base, inputs): the base comes first (None for task vectors), then the "
+                             "list of inputs")
     if len(inputs) < 2:
         raise ParameterError("analyze needs at least two task vectors (or fine-tuned checkpoints with --base)")
     if len(inputs) > MAX_TASKS:
@@ -81,16 +100,17 @@ def analyze(
     check_choice(method, ("auto", "fused", "three_pass"), "analysis method")
     percents = parse_k_list(k)
     tie_rule = TieRule.parse(rule)
-    loaded = load_inputs(inputs, base=base, names=names, task_vectors=task_vectors,
-                         allow_missing=allow_missing, include=include, exclude=exclude)
+    where = parse_device(device)
+    loaded = load_inputs(inputs, **opts.reading())
     rules, group_source = _rules(groups, loaded)
     group_of, order = assign_groups(loaded.keys, rules)
     scope_of = _scope_ids(loaded.keys, group_of, order, scope)
-    sources = [VectorSource(v.vector, loaded.keys, label=v.label, finite=not allow_nonfinite) for v in loaded.vectors]
+    sources = [VectorSource(v.vector, loaded.keys, label=v.label, finite=not opts.allow_nonfinite, device=where)
+               for v in loaded.vectors]
     sizes = scope_sizes(sources[0], scope_of)
     fused = None
     if scope != "tensor" and method in ("auto", "fused"):
-        fused = fused_counts(sources, loaded.keys, group_of, scope_of, sizes, percents, tie_rule, progress,
+        fused = fused_counts(sources, loaded.keys, group_of, scope_of, sizes, percents, tie_rule, opts.progress,
                              count_zeros)
     if fused is None and method == "fused":
         raise ParameterError("the two-pass analysis cannot run on these inputs (too many ties in a threshold "
@@ -99,7 +119,7 @@ def analyze(
         counts, thresholds = fused
     else:
         selections = thresholds_for(sources, percents, scope, scope_of, sizes, tie_rule)
-        counts = count_masks(sources, loaded.keys, group_of, scope_of, percents, selections, tie_rule, progress,
+        counts = count_masks(sources, loaded.keys, group_of, scope_of, percents, selections, tie_rule, opts.progress,
                              count_zeros)
         thresholds = selection_thresholds(selections)
     tasks = [v.name for v in loaded.vectors]

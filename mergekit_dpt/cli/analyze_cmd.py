@@ -27,6 +27,8 @@ if TYPE_CHECKING:
 @input_options(base_help="Inputs are fine-tuned checkpoints of this base.")
 @click.option("--json", "as_json", is_flag=True, help="Print the report as JSON on stdout.")
 @click.option("--plot", type=click.Path(dir_okay=False), help="Save stacked group bars and the Overlap(K) curve.")
+@click.option("--device", default="cpu", show_default=True, metavar="cpu|cuda|cuda:N",
+              help="Where keys, masks and histograms are computed (counts identical to the CPU's).")
 @quiet_flag
 def analyze(
     inputs: tuple[str, ...],
@@ -38,6 +40,7 @@ def analyze(
     count_zeros: bool,
     as_json: bool,
     plot: str | None,
+    device: str,
     quiet: bool,
 ) -> None:
     """Measure how the parameter regions of two or more tasks collide.
@@ -49,12 +52,14 @@ def analyze(
     """
     from mergekit_dpt.analysis import analyze as run_analyze
     from mergekit_dpt.analysis import parse_k_list
+    from mergekit_dpt.devices import parse_device
     from mergekit_dpt.errors import ParameterError
     from mergekit_dpt.taskvector.loading import parse_names
 
     if len(inputs) < 2:
         raise click.UsageError("give at least two inputs to compare")
     percents = parse_k_list(k_list)
+    parse_device(device)  # an unavailable device: exit 1 before any file is read
     task_names = parse_names(options.names, len(inputs))
     if plot is not None:
         from mergekit_dpt.analysis.plot import require_matplotlib
@@ -66,12 +71,10 @@ def analyze(
 
         check_owned(Path(plot))  # refused before the analysis runs, not after
     with progress_bar("analysing", quiet) as update:
-        report = run_analyze(
-            list(inputs), **options.replace(names=task_names).reading(), k=percents, scope=scope, rule=rule,
-            groups=list(groups), allow_nonfinite=options.allow_nonfinite,
-            progress=lambda stage, done, total: update(done, total, stage),
-            count_zeros=count_zeros,
-        )
+        progress = lambda stage, done, total: update(done, total, stage)  # noqa: E731
+        report = run_analyze(None, list(inputs), k=percents, scope=scope, rule=rule, groups=list(groups),
+                             count_zeros=count_zeros, device=device,
+                             options=options.replace(names=task_names, progress=progress))
     if plot is not None:
         from mergekit_dpt.analysis.plot import plot_report
 

@@ -95,7 +95,9 @@ def overwrite_flag(func: F) -> F:
 
 
 def quiet_flag(func: F) -> F:
-    return click.option("-q", "--quiet", is_flag=True, help="No progress bar on stderr.")(func)
+    return click.option("-q", "--quiet", is_flag=True,
+                        help="Errors and warnings only: no progress bar, no summary line (a report or --json "
+                             "asked for still prints).")(func)
 
 
 @contextmanager
@@ -126,3 +128,17 @@ def _force_progress() -> bool:
     import os
 
     return os.environ.get("DPTMERGE_PROGRESS") == "1"
+
+
+def lora_summary(report: Any, output: str) -> list[str]:
+    """What ``--to-lora`` wrote, in a few lines (``merge`` and ``extract``)."""
+    lora, saved, left = report.routed("lora"), report.routed("modules_to_save"), report.routed("left_out")
+    ranks = sorted({t.rank for t in lora})
+    lines = [f"wrote {output}: {len(lora)} LoRA tensors (rank {', '.join(map(str, ranks)) or '-'}), "
+             f"{len(saved)} in modules_to_save, {report.adapter_params:,} adapter parameters; "
+             f"relative error {report.total_error:.3g} in total"]
+    worst = sorted(lora, key=lambda t: -t.error)[:5]
+    lines += [f"  {t.name}: rank {t.rank}, relative error {t.error:.3g}" for t in worst]
+    if left:
+        lines.append(f"left out {len(left)} changed tensor(s): " + "; ".join(f"{t.name} ({t.reason})" for t in left))
+    return lines

@@ -167,6 +167,32 @@ def aligned_lines(header: tuple[str, ...], rows: list[tuple[str, ...]], right: s
     return [line(header), *map(line, rows)]
 
 
+def render_adapter(info: dict[str, Any], show_modules: bool) -> None:
+    """Print an adapter's config and (``show_modules``) the base tensors it adapts."""
+    from rich.markup import escape
+    from rich.table import Table
+
+    console = stdout_console()
+    config = info["config"]
+    console.print(f"[bold]{escape(info['path'])}[/bold]  (PEFT {config.get('peft_type') or 'LORA'} adapter, "
+                  f"{info['variant']}, {info['num_params']:,} stored parameters)")
+    for key in ("r", "lora_alpha", "target_modules", "modules_to_save", "rank_pattern", "alpha_pattern", "bias",
+                "fan_in_fan_out", "base_model_name_or_path"):
+        value = config.get(key)
+        if value not in (None, {}, [], False) or key in ("r", "lora_alpha"):
+            console.print(f"{key}: {value}", markup=False)
+    console.print(f"adapts {len(info['modules'])} base tensor(s)", markup=False)
+    if not show_modules:
+        return
+    table = Table(title="adapted base tensors", title_justify="left")
+    for col in ("base tensor", "kind", "rank", "scale"):
+        table.add_column(col, justify="right" if col in ("rank", "scale") else "left")
+    for row in info["modules"]:
+        scale = "" if row["scale"] is None else f"{row['scale']:.4g}"
+        table.add_row(escape(row["base_tensor"]), row["kind"], str(row["rank"] or ""), scale)
+    console.print(table)
+
+
 @click.command("inspect")
 @click.argument("checkpoint", type=click.Path(dir_okay=True))
 @click.option("--json", "as_json", is_flag=True, help="Print a JSON description on stdout.")
@@ -177,7 +203,20 @@ def inspect(checkpoint: str, as_json: bool, tensors: bool, groups: tuple[str, ..
 
     CHECKPOINT is a .safetensors file, a torch .pt/.pth/.bin/.ckpt file, or a Hugging Face folder.
     Only headers are read. The layer-group table shows the first 40 groups; --json lists all.
+    For a PEFT adapter (folder or weight file), its config (rank, alpha, variant, targets) and the
+    base tensors it adapts are shown instead.
     """
+    from mergekit_dpt.adapters import is_adapter
+
+    if is_adapter(checkpoint):
+        from mergekit_dpt.adapters.describe import describe_adapter
+
+        info = describe_adapter(checkpoint)
+        if as_json:
+            echo_json(info)
+        else:
+            render_adapter(info, tensors)
+        return
     if as_json:
         echo_json(describe(checkpoint, groups))
     else:

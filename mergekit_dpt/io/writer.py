@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import warnings
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
@@ -25,6 +24,7 @@ from mergekit_dpt.io.locate import SAFE_INDEX, WEIGHT_SUFFIXES
 from mergekit_dpt.io.plan import assign_shards, data_layout, reserve_size, shard_names
 from mergekit_dpt.io.rawio import byte_view, copy_range, require_little_endian, write_all
 from mergekit_dpt.io.safetensors_format import encode_header, pack_header
+from mergekit_dpt.io.sidefiles import check_copy_files, check_extra_files, copy_durable, write_durable
 from mergekit_dpt.io.sizes import format_size, parse_size
 
 _CREATE = os.O_RDWR | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0)
@@ -112,6 +112,7 @@ class CheckpointWriter:
         protect: Iterable[str | os.PathLike[str]] = (),
         copy_files: Iterable[str | os.PathLike[str]] = (),
         overwrite: bool = False,
+        extra_files: Mapping[str, bytes] | None = None,
     ) -> None:
         require_little_endian(OutputError)
         self.path = Path(os.fspath(path))
@@ -121,7 +122,8 @@ class CheckpointWriter:
         self._metadata = _check_metadata(metadata or {})
         limit = None if max_shard_size is None else parse_size(max_shard_size)
         self._groups = assign_shards(list(self._specs.values()), limit)
-        self._copy = _check_copy_files(copy_files, self._folder, self.path)
+        self._copy = check_copy_files(copy_files, self._folder, self.path)
+        self._extra = check_extra_files(extra_files or {}, self._copy, self._folder, self.path)
         self._protect = tuple(protect)
         self._overwrite = overwrite
         self._metadata.update(ownership.stamp(self._output_names()))
@@ -146,7 +148,7 @@ class CheckpointWriter:
         if not self._folder:
             return None
         names = shard_names(len(self._groups))
-        return [*names, *([SAFE_INDEX] if len(names) > 1 else []), *(p.name for p in self._copy)]
+        return [*names, *([SAFE_INDEX] if len(names) > 1 else []), *(p.name for p in self._copy), *self._extra]
 
     def _check_target(self) -> str | None:
         """Refuse a protected or foreign target; returns why it is foreign when ``overwrite`` allows it."""
@@ -254,11 +256,14 @@ class CheckpointWriter:
             return [self.path]
         names = [s.path.name for s in self._shards]
         if len(names) > 1:
-            _write_durable(self._temp / SAFE_INDEX, _index_json(self._shards))
+            write_durable(self._temp / SAFE_INDEX, _index_json(self._shards))
             names.append(SAFE_INDEX)
         for source in self._copy:
-            _copy_durable(source, self._temp / source.name)
+            copy_durable(source, self._temp / source.name)
             names.append(source.name)
+        for name, data in self._extra.items():
+            write_durable(self._temp / name, data)
+            names.append(name)
         atomic.fsync_dir(self._temp)
         atomic.publish_folder(self._temp, self.path)
         return [self.path / name for name in names]
@@ -329,22 +334,6 @@ def _check_metadata(metadata: Mapping[str, str]) -> dict[str, str]:
     return dict(metadata)
 
 
-def _check_copy_files(copy_files: Iterable[str | os.PathLike[str]], folder: bool, path: Path) -> list[Path]:
-    sources = [Path(os.fspath(p)) for p in copy_files]
-    if sources and not folder:
-        raise OutputError(f"cannot copy files next to the single file {path}; give a folder path instead")
-    names = [p.name for p in sources]
-    problems = {
-        "missing": [str(p) for p in sources if not p.is_file()],
-        "duplicate names": sorted({n for n in names if names.count(n) > 1}),
-        "names of checkpoint files": sorted(n for n in names if n.endswith((".safetensors", ".index.json"))),
-    }
-    found = [f"{what}: {format_names(items)}" for what, items in problems.items() if items]
-    if found:
-        raise OutputError(f"cannot copy files into {path} ({'; '.join(found)})")
-    return sources
-
-
 def _index_json(shards: Sequence[_Shard]) -> bytes:
     weight_map = {name: s.path.name for s in shards for name in s.entries}
     document = {
@@ -352,19 +341,6 @@ def _index_json(shards: Sequence[_Shard]) -> bytes:
         "weight_map": dict(sorted(weight_map.items())),
     }
     return (json.dumps(document, indent=2) + "\n").encode("utf-8")
-
-
-def _write_durable(path: Path, data: bytes) -> None:
-    with open(path, "xb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-
-
-def _copy_durable(source: Path, target: Path) -> None:
-    shutil.copyfile(source, target)
-    with open(target, "rb+") as f:
-        os.fsync(f.fileno())
 
 
 def cpu_contiguous(tensor: object, name: str) -> torch.Tensor:

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from mergekit_dpt.merge.api import MergeResult, build_plan, merge, write_merge
 from mergekit_dpt.merge.context import TaskTensor, TensorStats
-from mergekit_dpt.merge.engine import MergePlan, MergeSummary, ProgressEvent
+from mergekit_dpt.merge.engine import MergePlan, ProgressEvent
 from mergekit_dpt.merge.params import PerTask, param
 from mergekit_dpt.merge.registry import (
     ENTRY_POINT_GROUP,
@@ -26,6 +26,7 @@ from mergekit_dpt.merge.registry import (
     register,
 )
 from mergekit_dpt.merge.stats import Request, TopK
+from mergekit_dpt.merge.summary import MergeSummary
 
 __all__ = [
     "ENTRY_POINT_GROUP",

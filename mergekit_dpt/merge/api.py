@@ -28,14 +28,17 @@ from typing import Any
 import torch
 
 from mergekit_dpt.checks import check_choice, compile_filters
+from mergekit_dpt.devices import parse_device
 from mergekit_dpt.errors import ParameterError
 from mergekit_dpt.io import CheckpointWriter, side_files
-from mergekit_dpt.merge.engine import DTYPES, MergePlan, MergeSummary, Progress, TensorMerger, compute_statistics, timer
+from mergekit_dpt.merge.engine import DTYPES, MergePlan, Progress, TensorMerger, TensorParams, compute_statistics
 from mergekit_dpt.merge.params import params_to_json, parse_params
 from mergekit_dpt.merge.reading import BaseLike, InputLike, InputSet, open_inputs
 from mergekit_dpt.merge.registry import MethodSpec, get_method
 from mergekit_dpt.merge.stats import Statistics
+from mergekit_dpt.merge.summary import MergeSummary, timer
 from mergekit_dpt.provenance import METADATA_KEY, provenance
+from mergekit_dpt.taskvector.options import InputOptions, resolve
 
 PathLike = str | os.PathLike[str]
 
@@ -70,26 +73,33 @@ def build_plan(
     exclude: str | None = None,
     params: Mapping[str, Any] | None = None,
     allow_nonfinite: bool = False,
+    tensor_params: TensorParams | None = None,
+    device: str | torch.device | None = None,
 ) -> MergePlan:
-    """Validate everything (method, parameters, weights, options), then open the inputs."""
+    """Validate everything (method, parameters, weights, options), then open the inputs.
+
+    ``tensor_params`` (optional) gives each tensor its own parsed parameters and weights (mergekit
+    gradients and filters); ``params`` and ``weights`` then describe the merge as a whole.
+    ``device``: ``cpu`` (default), ``cuda`` or ``cuda:N`` (see :func:`mergekit_dpt.devices.parse_device`).
+    """
     spec = get_method(method)
     num = len(inputs)
     parsed: Any = parse_params(spec.params, dict(params or {}), max(num, 1), spec.name)
     weight_tuple = parse_weights(weights, num)
-    if spec.validate is not None:
-        spec.validate(parsed, weight_tuple)
+    need = spec.needs(parsed, weight_tuple)  # cross-parameter checks, and what the parameters need
     check_choice(dtype, DTYPES, "--dtype")
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise ParameterError(f"--seed must be a non-negative integer, got {seed!r}")
-    if spec.requires_masks is not None and spec.requires_masks(parsed) and len(masks or {}) != num:
+    if need == "masks" and len(masks or {}) != num:
         raise ParameterError(f"method {spec.name!r} with these parameters needs a --mask for every input")
     compile_filters(include, exclude)  # a bad regex is refused before any file opens
+    where = parse_device(device)  # so is a device this machine lacks
     opened = open_inputs(inputs, base=base, needs_base=spec.needs_base, names=names, masks=masks,
                          task_vectors=task_vectors, allow_missing=allow_missing, include=include,
                          exclude=exclude, method=spec.name, allow_nonfinite=allow_nonfinite,
-                         material_masks=spec.material_masks is not None and spec.material_masks(parsed))
+                         material_masks=need == "material_masks")
     _warn_inputs(opened)
-    return MergePlan(spec, parsed, weight_tuple, seed, opened, dtype)
+    return MergePlan(spec, parsed, weight_tuple, seed, opened, dtype, tensor_params, where)
 
 
 def _warn_inputs(inputs: InputSet) -> None:
@@ -112,9 +122,9 @@ def _file_size(paths: Sequence[Path]) -> int:
 def _describe(store: Any, label: str) -> dict[str, Any]:
     files = [Path(p) for p in store.files] if store is not None else []
     info: dict[str, Any] = {"path": label, "size": _file_size(files)}
-    sha = store.header_sha256() if store is not None else None
-    if sha is not None:  # in-memory inputs have no header
-        info["header_sha256"] = sha
+    fingerprint = store.fingerprint() if store is not None else None
+    if fingerprint is not None:  # content, not just names and shapes: a base and its fine-tunes differ
+        info["fingerprint"] = fingerprint
     return info
 
 
@@ -123,7 +133,8 @@ def merge_record(plan: MergePlan) -> dict[str, Any]:
     inputs = plan.inputs
     tasks = []
     for t, w in zip(inputs.tasks, plan.weights):
-        entry = {"name": t.name, "kind": t.kind, "weight": w, **_describe(t.reader, t.label)}
+        store = inputs.base if t.kind == "reference" else t.store  # the reference point is the base itself
+        entry = {"name": t.name, "kind": t.kind, "weight": w, **_describe(store, t.label)}
         if t.mask is not None:
             entry["mask"] = t.mask.label
         tasks.append(entry)
@@ -187,6 +198,10 @@ class MergeResult(Mapping[str, torch.Tensor]):
     def __len__(self) -> int:
         return len(self.inputs.output_keys())
 
+    def task_vector(self) -> MergedDelta:
+        """The merged task vector (merged - base) of the merged tensors, computed lazily in float32."""
+        return MergedDelta(self)
+
     def to_dict(self, progress: Progress | None = None) -> dict[str, torch.Tensor]:
         """Every tensor in memory (small models; use :meth:`save` for large ones)."""
         merger = TensorMerger(self.plan, self.statistics(progress))
@@ -205,13 +220,12 @@ class MergeResult(Mapping[str, torch.Tensor]):
         start = timer()
         target = Path(os.fspath(path))
         folder = not target.name.endswith(".safetensors")
-        base_dir = Path(self.inputs.base_label)
-        copy = side_files(base_dir) if folder and base_dir.is_dir() else []
+        copy, written = self._side_files(folder)
         shard = max_shard_size if max_shard_size is not None else ("5GB" if folder else None)
         record = merge_record(self.plan)
         writer = CheckpointWriter(target, self.plan.output_specs(), provenance("merge", **record),
                                   max_shard_size=shard, protect=self.inputs.files(), copy_files=copy,
-                                  overwrite=overwrite)
+                                  overwrite=overwrite, extra_files=written)
         stats = self.statistics(progress)
         merger = TensorMerger(self.plan, stats)
         with writer, ThreadPoolExecutor(1, thread_name_prefix="dptmerge-write") as pool:
@@ -233,6 +247,12 @@ class MergeResult(Mapping[str, torch.Tensor]):
                 meta = json.loads(provenance("merge", **record)[METADATA_KEY])
                 writer.update_metadata({METADATA_KEY: json.dumps({**meta, **extra}, sort_keys=True, default=str)})
         return self._summary(writer.files, timer() - start, stats, merger.nonfinite)
+
+    def _side_files(self, folder: bool) -> tuple[list[Path], dict[str, bytes]]:
+        """The files written beside the tensors of a folder output: paths to copy, and files from bytes."""
+        base_dir = Path(self.inputs.base_label)
+        copy = side_files(base_dir) if folder and base_dir.is_dir() else []
+        return config_with_dtype(copy, self.plan.dtype)
 
     def _summary(self, files: Sequence[Path], seconds: float, stats: Statistics,
                  nonfinite: dict[str, dict[str, Any]]) -> MergeSummary:
@@ -277,12 +297,15 @@ def merge(
     weights: str | Sequence[float] | None = None,
     masks: Mapping[str, Any] | None = None,
     seed: int = 0,
-    dtype: str = "same",
+    dtype: str | None = None,
     task_vectors: bool = False,
     allow_missing: bool = False,
     include: str | None = None,
     exclude: str | None = None,
     allow_nonfinite: bool = False,
+    tensor_params: TensorParams | None = None,
+    options: InputOptions | None = None,
+    device: str | torch.device | None = None,
     **params: Any,
 ) -> MergeResult:
     """Merge ``inputs`` onto ``base`` with ``method``; returns a lazy :class:`MergeResult`.
@@ -292,11 +315,54 @@ def merge(
     ``float16``. Parameters not known to the method raise :class:`ParameterError`. NaN/Inf in an
     input, or a merged or cast tensor that overflows, raise :class:`NonFiniteError` unless
     ``allow_nonfinite`` (then they are written, with a warning and a record in the metadata).
+    ``tensor_params`` maps a tensor name to its own (parsed parameters, weights); see :func:`build_plan`.
+    ``options``: an :class:`~mergekit_dpt.taskvector.options.InputOptions` holding the input options
+    (the same object the CLI builds); the keyword arguments of the same names may be given instead.
+    ``device``: where tensors are computed, ``cpu`` (default), ``cuda`` or ``cuda:N``.
     """
-    plan = build_plan(method, base, inputs, names=names, weights=weights, masks=masks, seed=seed, dtype=dtype,
-                      task_vectors=task_vectors, allow_missing=allow_missing, include=include, exclude=exclude,
-                      params=params, allow_nonfinite=allow_nonfinite)
+    opts = resolve(options, base=base, names=names, task_vectors=task_vectors, allow_missing=allow_missing,
+                   include=include, exclude=exclude, allow_nonfinite=allow_nonfinite, dtype=dtype)
+    plan = build_plan(method, opts.base, inputs, names=opts.names, weights=weights, masks=masks, seed=seed,
+                      dtype=opts.dtype or "same", task_vectors=opts.task_vectors, allow_missing=opts.allow_missing,
+                      include=opts.include, exclude=opts.exclude, params=params,
+                      allow_nonfinite=opts.allow_nonfinite, tensor_params=tensor_params, device=device)
     return MergeResult(plan)
+
+
+def config_with_dtype(copy: list[Path], dtype: str) -> tuple[list[Path], dict[str, bytes]]:
+    """The side files to copy, with a Hugging Face ``config.json`` rewritten to say the output dtype
+    (``torch_dtype`` and/or ``dtype``, whichever it holds; both when it holds neither), so that
+    ``from_pretrained`` loads the tensors in the dtype they are stored in."""
+    config = next((p for p in copy if p.name == "config.json"), None)
+    if config is None or dtype == "same":
+        return copy, {}
+    from mergekit_dpt.io.jsonio import load_json
+
+    document = load_json(config.read_bytes(), f"{config} is not valid JSON")
+    if not isinstance(document, dict):
+        return copy, {}
+    keys = [k for k in ("torch_dtype", "dtype") if k in document] or ["torch_dtype", "dtype"]
+    document.update({k: dtype for k in keys})
+    data = (json.dumps(document, indent=2, sort_keys=True) + "\n").encode("utf-8")
+    return [p for p in copy if p is not config], {"config.json": data}
+
+
+class MergedDelta:
+    """``merged - base`` of a :class:`MergeResult`, tensor by tensor (e.g. for ``--to-lora``): keys,
+    shapes and float32 values; the copied tensors of the base have no delta and are not listed."""
+
+    def __init__(self, result: MergeResult) -> None:
+        self._result = result
+
+    def keys(self) -> list[str]:
+        return list(self._result.inputs.keys)
+
+    def shape(self, key: str) -> tuple[int, ...]:
+        return self._result.inputs.shape(key)
+
+    def __getitem__(self, key: str) -> torch.Tensor:
+        base = self._result.inputs.base.get_tensor(key).to(torch.float32)
+        return self._result[key].to(torch.float32) - base
 
 
 def write_merge(
@@ -308,8 +374,8 @@ def write_merge(
     max_shard_size: int | str | None = None,
     progress: Progress | None = None,
     overwrite: bool = False,
-    **options: Any,
+    **kwargs: Any,
 ) -> MergeSummary:
     """:func:`merge` then :meth:`MergeResult.save` to ``output`` (same options and parameters)."""
-    with merge(method, base, inputs, **options) as result:
+    with merge(method, base, inputs, **kwargs) as result:
         return result.save(output, max_shard_size=max_shard_size, progress=progress, overwrite=overwrite)

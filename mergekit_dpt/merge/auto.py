@@ -6,8 +6,9 @@ state dict to a user score (lower is better: a validation loss or error), and re
 every score, so the choice is auditable. Ties go to the smaller K (the sparser merge).
 
 A score is any ``callable(state_dict) -> float``. On the command line ``--score MODULE:FUNCTION``
-imports one; ``--score motion`` uses the bundled motion model's validation split
-(:func:`mergekit_dpt.motion.scoring.merge_scorer`).
+imports one; ``--score NAME[:OPTION]`` builds a scorer registered in the entry-point group
+``mergekit_dpt.scorers``: ``--score motion`` (registered by this package) is the bundled motion
+model's validation error (:func:`mergekit_dpt.motion.scoring.merge_scorer`).
 """
 
 from __future__ import annotations
@@ -86,12 +87,23 @@ def _fields(spec: MethodSpec) -> Sequence[Any]:
     return dataclasses.fields(spec.params)
 
 
-def load_score(text: str) -> Score:
-    """A score from ``MODULE:FUNCTION`` (the CLI resolves ``motion[:SPLIT]`` itself: merging never
-    imports the motion model)."""
+SCORER_GROUP = "mergekit_dpt.scorers"
+
+
+def load_score(text: str, base: Any = None, inputs: Sequence[Any] = ()) -> Score:
+    """A score from ``NAME[:OPTION]`` (a scorer registered in the entry-point group
+    ``mergekit_dpt.scorers``: a factory ``(base, inputs, option) -> score``; the package registers
+    ``motion``) or ``MODULE:FUNCTION``. Merging never imports a scorer's package until it is named."""
+    from importlib import metadata
+
+    name, _, option = text.partition(":")
+    registered = {ep.name: ep for ep in metadata.entry_points(group=SCORER_GROUP)}
+    if name in registered:
+        return registered[name].load()(base, inputs, option)
     module_name, sep, attr = text.partition(":")
     if not sep or not module_name or not attr:
-        raise ParameterError(f"--score expects MODULE:FUNCTION or 'motion', got {text!r}")
+        names = ", ".join(sorted(registered)) or "none"
+        raise ParameterError(f"--score expects MODULE:FUNCTION or a registered scorer ({names}), got {text!r}")
     try:
         module = importlib.import_module(module_name)
     except ImportError as exc:

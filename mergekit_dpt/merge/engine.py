@@ -20,15 +20,15 @@ once and written again under each name.
 
 from __future__ import annotations
 
-import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import torch
 
 from mergekit_dpt.checks import all_finite
+from mergekit_dpt.devices import CPU, DeviceBuffers, is_cpu
 from mergekit_dpt.errors import NonFiniteError, ParameterError
 from mergekit_dpt.io import TensorInfo
 from mergekit_dpt.merge import steps
@@ -44,7 +44,6 @@ from mergekit_dpt.merge.stats import (
     tensor_selections,
 )
 from mergekit_dpt.select import Selection
-from mergekit_dpt.taskvector.stores import Buffers
 
 ASYNC_NUMEL = 1 << 22  # tensors up to this size are double-buffered so writing overlaps computing
 DTYPES: dict[str, torch.dtype | None] = {
@@ -65,6 +64,8 @@ class ProgressEvent:
 
 
 Progress = Callable[[ProgressEvent], None]
+TensorParams = Callable[[str], tuple[Any, tuple[float, ...]]]
+"""Per-tensor parameters: tensor name -> (parsed params, weights), for configs whose values vary by tensor."""
 
 
 @dataclass(frozen=True)
@@ -77,6 +78,14 @@ class MergePlan:
     seed: int
     inputs: InputSet
     dtype: str = "same"
+    tensor_params: TensorParams | None = None  # None: ``params`` and ``weights`` hold for every tensor
+    device: torch.device = CPU  # where tensors are computed (parsed by devices.parse_device)
+
+    def for_tensor(self, key: str) -> tuple[Any, tuple[float, ...]]:
+        """The parameters and weights of tensor ``key``."""
+        if self.tensor_params is None:
+            return self.params, self.weights
+        return self.tensor_params(key)
 
     def output_dtype(self, key: str) -> torch.dtype:
         stored = self.inputs.base.dtype(key)
@@ -119,7 +128,7 @@ def compute_statistics(plan: MergePlan, progress: Progress | None = None) -> Sta
     if top_k is not None and top_k.scope == "global":
         meter = _Meter(progress, "statistics", 2 * _pass_bytes(inputs), 2 * len(inputs.keys) * inputs.num_tasks)
         stats.selections = {top_k.label: global_selections(top_k, inputs, plan.spec.prepare, plan.params,
-                                                           plan.seed, meter)}
+                                                           plan.seed, meter, plan.device)}
     if request.majority_sign:
         meter = _Meter(progress, "sums", _pass_bytes(inputs), len(inputs.keys))
         merger = TensorMerger(plan, stats)
@@ -149,8 +158,11 @@ class TensorMerger:
         self.stats = stats
         self.request = plan.request()
         self._cache: dict[str, list[Selection]] = stats.tensor_selections  # per-tensor selections (small)
-        self._scratch = Buffers()
+        self.device = plan.device
+        self._scratch = DeviceBuffers(plan.device)  # keys and masks (on the device)
+        self._dev = DeviceBuffers(plan.device)  # device copies of base, deltas, masks, result
         self.nonfinite: dict[str, dict[str, Any]] = {}  # --allow-nonfinite: tensor -> counts and cause
+        self.host_combined: set[str] = set()  # methods whose combine fell back to the CPU (--device cuda)
 
     def bytes_of(self, key: str) -> int:
         inputs = self.plan.inputs
@@ -159,9 +171,10 @@ class TensorMerger:
     def read(self, key: str, fetched: Fetched | None = None) -> _Read:
         """theta_0 and every task's delta of ``key``: masked, prepared, and trimmed if the method asks."""
         plan, inputs = self.plan, self.plan.inputs
+        params = plan.for_tensor(key)[0]
         base = inputs.read_base(key, fetched)
         masks = [inputs.read_mask(t, key) for t in range(inputs.num_tasks)]
-        deltas = []
+        deltas: list[torch.Tensor] = []
         for t in range(inputs.num_tasks):
             delta = inputs.read_delta(t, key, base, inputs.buffer(f"delta{t}", key), fetched)
             mask = masks[t]
@@ -169,10 +182,13 @@ class TensorMerger:
                 delta.mul_(mask)
             if plan.spec.prepare is not None:
                 task = TaskTensor(key, t, inputs.shape(key), plan.seed, mask)
-                delta = plan.spec.prepare(delta, task, plan.params).reshape(-1)
-            deltas.append(delta)
+                delta = plan.spec.prepare(delta, task, params).reshape(-1)  # on the CPU: the same draws
+            deltas.append(self._dev.upload(f"delta{t}", delta))
+        if not is_cpu(self.device):
+            base = self._dev.upload("base", base)
+            masks = [None if m is None else self._dev.upload(f"mask{t}", m) for t, m in enumerate(masks)]
         selections = self._selections(key, deltas, masks)
-        if selections is not None and self.request.trim:
+        if selections is not None and self._request(key).trim:
             for t, delta in enumerate(deltas):
                 for c, sl in enumerate(chunk_slices(delta.numel())):
                     shrink_to_selection(selections[t], t, key, c, delta[sl])
@@ -183,6 +199,7 @@ class TensorMerger:
         read = self.read(key)
         untrimmed = read.selections is not None and not self.request.trim
         total = 0.0
+        on_device = torch.zeros((), dtype=torch.float64, device=self.device) if not is_cpu(self.device) else None
         for c, sl in enumerate(chunk_slices(read.base.numel())):
             parts = []
             for t, (delta, w) in enumerate(zip(read.deltas, self.plan.weights)):
@@ -191,12 +208,26 @@ class TensorMerger:
                     part = part.clone()
                     shrink_to_selection(read.selections[t], t, key, c, part)  # type: ignore[index]
                 parts.append(part if w == 1 else part * w)
-            total += float(steps.elect_sign(parts).sum())
-        return total
+            signs = steps.elect_sign(parts).sum()  # an integer: exact in float32 and float64 alike
+            if on_device is not None:
+                on_device += signs  # one host sync per tensor, below
+            else:
+                total += float(signs)
+        return float(on_device) if on_device is not None else total
+
+    def _request(self, key: str) -> Request:
+        """What the method asks for tensor ``key`` (the plan's request unless parameters vary by tensor)."""
+        if self.plan.tensor_params is None:
+            return self.request
+        request = self.plan.spec.request(self.plan.for_tensor(key)[0], self.plan.inputs.num_tasks)
+        if request.majority_sign or (request.top_k is not None and request.top_k.scope == "global"):
+            raise ParameterError(f"tensor {key!r}: parameters that vary by tensor need per-tensor statistics "
+                                 f"(scope=tensor, no global majority sign) for method {self.plan.spec.name!r}")
+        return request
 
     def _selections(self, key: str, deltas: list[torch.Tensor],
                     masks: list[torch.Tensor | None]) -> list[Selection] | None:
-        top_k = self.request.top_k
+        top_k = self._request(key).top_k
         if top_k is None:
             return None
         if top_k.scope == "global":
@@ -208,12 +239,14 @@ class TensorMerger:
     def _masks(self, key: str, read: _Read, c: int, sl: slice) -> list[torch.Tensor]:
         """The keep-masks of chunk ``c`` (valid until the next chunk)."""
         out = []
+        trim = self._request(key).trim
         for t, delta in enumerate(read.deltas):
             eligible = read.eligible[t]
             part = None if eligible is None else eligible[sl]
             if read.selections is None:
-                out.append(part if part is not None else torch.ones(sl.stop - sl.start, dtype=torch.bool))
-            elif self.request.trim and not keeps_zeros(read.selections[t]):
+                out.append(part if part is not None else
+                           torch.ones(sl.stop - sl.start, dtype=torch.bool, device=self.device))
+            elif trim and not keeps_zeros(read.selections[t]):
                 out.append(delta[sl] != 0)  # a trimmed delta is non-zero exactly where it is kept
             else:
                 out.append(selection_mask(read.selections[t], t, key, c, delta[sl], part, self._scratch))
@@ -223,14 +256,14 @@ class TensorMerger:
         return self.stats.majority_sign() if self.request.majority_sign else 0.0
 
     def _stats(self, key: str, read: _Read, c: int, sl: slice) -> TensorStats:
-        masks = self._masks(key, read, c, sl) if self.request.masks else ()
+        masks = self._masks(key, read, c, sl) if self._request(key).masks else ()
         return TensorStats(key, self.plan.inputs.shape(key), masks, self._majority())
 
     def _whole_stats(self, key: str, read: _Read) -> TensorStats:
         shape = self.plan.inputs.shape(key)
         masks: list[torch.Tensor] = []
-        if self.request.masks:
-            masks = [torch.empty(read.base.numel(), dtype=torch.bool) for _ in read.deltas]
+        if self._request(key).masks:
+            masks = [torch.empty(read.base.numel(), dtype=torch.bool, device=self.device) for _ in read.deltas]
             for c, sl in enumerate(chunk_slices(read.base.numel())):
                 for whole, part in zip(masks, self._masks(key, read, c, sl)):
                     whole[sl] = part
@@ -243,7 +276,8 @@ class TensorMerger:
         """
         inputs, spec = self.plan.inputs, self.plan.spec
         read = self.read(key, fetched)
-        out = inputs.buffer(f"out{slot}", key)
+        host = inputs.buffer(f"out{slot}", key)
+        out = host if is_cpu(self.device) else self._dev.get("out", host.numel(), host.dtype)
         if spec.elementwise:  # bounded temporaries: the method sees slices, the result is the same
             for c, sl in enumerate(chunk_slices(out.numel())):
                 part = self._combine(key, read.base[sl], [d[sl] for d in read.deltas], self._stats(key, read, c, sl))
@@ -254,11 +288,22 @@ class TensorMerger:
                                     self._whole_stats(key, read)))
             out.add_(read.base)
         self._check_finite(key, out, [read.base, *read.deltas], None)
-        return self._cast(key, out, slot)
+        if out is not host:
+            host.copy_(out)  # back to the CPU (the cast and the writer work there)
+        return self._cast(key, host, slot)
 
     def _combine(self, key: str, base: torch.Tensor, deltas: list[torch.Tensor], stats: TensorStats) -> torch.Tensor:
         """The method's merged delta, checked and flat."""
-        result = self.plan.spec.combine(base, deltas, self.plan.weights, self.plan.params, stats)
+        params, weights = self.plan.for_tensor(key)
+        try:
+            result = self.plan.spec.combine(base, deltas, weights, params, stats)
+        except RuntimeError as exc:  # a method whose code builds CPU tensors: run it on the CPU instead
+            if is_cpu(self.device) or "device" not in str(exc):
+                raise
+            self.host_combined.add(self.plan.spec.name)
+            host = replace(stats, masks=[m.cpu() for m in stats.masks])
+            result = self.plan.spec.combine(base.cpu(), [d.cpu() for d in deltas], weights, params, host)
+            result = result.to(self.device) if isinstance(result, torch.Tensor) else result
         if not isinstance(result, torch.Tensor) or result.numel() != base.numel():
             raise ParameterError(f"method {self.plan.spec.name!r} returned a {type(result).__name__} "
                                  f"{_shape_of(result)} for tensor {key!r} of shape {list(self.plan.inputs.shape(key))}")
@@ -358,27 +403,3 @@ def _advice(cast_from: torch.dtype | None, inherited: int) -> str:
 
 def _shape_of(value: object) -> str:
     return f"of shape {list(value.shape)}" if isinstance(value, torch.Tensor) else ""
-
-
-@dataclass(frozen=True)
-class MergeSummary:
-    """What a written merge did (also the ``--json`` output)."""
-
-    method: str
-    parameters: dict[str, Any]
-    output: list[str]
-    tensors_merged: int
-    tensors_copied: int
-    num_params: int
-    seconds: float
-    statistics: dict[str, Any]
-    skipped: list[str]
-    left_out: dict[str, list[str]]
-    nonfinite: dict[str, dict[str, Any]]
-
-    def to_json(self) -> dict[str, Any]:
-        return dict(self.__dict__)
-
-
-def timer() -> float:
-    return time.perf_counter()

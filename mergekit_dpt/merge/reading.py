@@ -22,6 +22,7 @@ from mergekit_dpt.checks import all_finite, check_finite, check_shape, filter_ke
 from mergekit_dpt.errors import KeyMismatchError, ParameterError, format_names
 from mergekit_dpt.merge.masks import MaskFile, open_mask
 from mergekit_dpt.taskvector import TaskVector
+from mergekit_dpt.taskvector.deltas import DeltaSource, ZeroDelta
 from mergekit_dpt.taskvector.loading import default_names, load_inputs
 from mergekit_dpt.taskvector.stores import Buffers, compute_dtype
 
@@ -31,35 +32,29 @@ BaseLike = str | os.PathLike[str] | Mapping[str, torch.Tensor]
 
 @dataclass
 class TaskInput:
-    """One task: where its delta comes from."""
+    """One task: its name, where its delta comes from (one :class:`DeltaSource`), and its DPT mask."""
 
     name: str
-    label: str
-    kind: str  # "finetuned" (reader - base) | "stored" (a task-vector file) | "vector" | "reference" (zero)
-    reader: Any = None
-    vector: TaskVector | None = None
+    source: DeltaSource
     metadata: Mapping[str, str] = field(default_factory=dict)
     mask: MaskFile | None = None
-    buffers: Buffers = field(default_factory=Buffers)
+
+    @property
+    def label(self) -> str:
+        return self.source.label
+
+    @property
+    def kind(self) -> str:
+        """For provenance records only ("finetuned", "stored", "vector", "reference")."""
+        return self.source.kind
 
     @property
     def store(self) -> Any:
-        """The checkpoint its tensors are read from, key by key; None for an in-memory vector and the
-        zero reference. The only place that reads ``kind``, with :attr:`minus_base` and :attr:`zero`."""
-        return self.reader if self.kind in ("finetuned", "stored") else None
-
-    @property
-    def minus_base(self) -> bool:
-        """The stored tensors are a fine-tune: the delta is stored - base."""
-        return self.kind == "finetuned"
-
-    @property
-    def zero(self) -> bool:
-        """The base itself as the first input of a base-less merge: its delta is zero."""
-        return self.kind == "reference"
+        """The checkpoint its tensors are read from key by key (read ahead); None in memory."""
+        return self.source.store
 
     def files(self) -> list[Path]:
-        return list(self.reader.files) if self.reader is not None else []
+        return self.source.files()
 
 
 @dataclass(frozen=True)
@@ -107,9 +102,7 @@ class InputSet:
         return n
 
     def compute_dtype(self, key: str) -> torch.dtype:
-        dtypes = [self.base.dtype(key)]
-        dtypes += [t.store.dtype(key) for t in self.tasks if t.store is not None]
-        return compute_dtype(*dtypes)
+        return compute_dtype(self.base.dtype(key), *(d for t in self.tasks for d in t.source.dtypes(key)))
 
     def base_nbytes(self, key: str) -> int:
         return self.numel(key) * self.base.dtype(key).itemsize
@@ -133,20 +126,7 @@ class InputSet:
                    raw: Fetched | None = None) -> torch.Tensor:
         """Task ``task``'s delta of ``key`` into ``out`` (or into its prefetched buffer); NaN/Inf refused."""
         t = self.tasks[task]
-        if t.zero:
-            return out.zero_()
-        if t.vector is not None:
-            out.copy_(t.vector.read_into(key, t.buffers).reshape(-1))
-        else:
-            stored = raw.tasks[task] if raw is not None else None
-            if stored is not None and stored.dtype == out.dtype:
-                out = stored
-            elif stored is not None:
-                out.copy_(stored)
-            else:
-                _read_as(t.store, key, out, self.buffers, out.dtype)
-            if t.minus_base:
-                out.sub_(base)
+        out = t.source.delta_into(key, out, base, raw.tasks[task] if raw is not None else None)
         if not self.allow_nonfinite and not all_finite(out):
             check_finite(key, out, t.label, culprit=None if all_finite(base) else self.base_label)
         return out
@@ -156,25 +136,18 @@ class InputSet:
 
         None when the task cannot be read in pieces (an in-memory task vector).
         """
-        t = self.tasks[task]
-        if t.vector is not None:
-            return None
-        cdtype = self.compute_dtype(key)
         parts = []
         for start, stop in ranges:
-            if t.zero:
-                parts.append(torch.zeros(stop - start, dtype=cdtype))
-                continue
-            values = t.store.read_range(key, start, stop).to(cdtype)
-            if t.minus_base:
-                values = values - self.base.read_range(key, start, stop).to(cdtype)
-            parts.append(values)
-        return torch.cat(parts) if parts else torch.empty(0, dtype=cdtype)
+            values = self.tasks[task].source.read_range(key, start, stop, self.base)
+            if values is None:
+                return None
+            parts.append(values.to(self.compute_dtype(key)))
+        return torch.cat(parts) if parts else torch.empty(0, dtype=self.compute_dtype(key))
 
     def can_prefetch(self) -> bool:
         """Whether every input is a file read by positional I/O (worth reading ahead in a thread)."""
         stores = [self.base, *(t.store for t in self.tasks if t.store is not None)]
-        return all(s.files for s in stores) and all(t.vector is None for t in self.tasks)
+        return all(s.files for s in stores) and all(t.kind != "vector" for t in self.tasks)
 
     def fetch(self, key: str, slot: str) -> Fetched:
         """Read ``key``'s stored base and task tensors into the buffers of ``slot`` (I/O only)."""
@@ -201,10 +174,11 @@ class InputSet:
 
     def close(self) -> None:
         """Close every file the inputs hold open (base, task checkpoints, mask files). Safe to call twice."""
-        stores = [self.base, *(t.reader for t in self.tasks), *(t.mask.store for t in self.tasks if t.mask)]
-        for store in stores:
-            if store is not None:
-                store.close()
+        self.base.close()
+        for t in self.tasks:
+            t.source.close()
+            if t.mask is not None:
+                t.mask.store.close()
 
     def files(self) -> list[Path]:
         paths = list(self.base.files)
@@ -260,9 +234,9 @@ def open_inputs(
                          exclude=exclude) if rest else None
     base_reader = loaded.base if loaded is not None else _open_store(base_item)
     base_label = labels[0] if reference else (str(base) if isinstance(base, (str, os.PathLike)) else "<base>")
-    tasks = [_task_input(v) for v in loaded.vectors] if loaded is not None else []
+    tasks = [TaskInput(v.name, v.source, v.metadata) for v in loaded.vectors] if loaded is not None else []
     if reference:
-        tasks.insert(0, TaskInput(task_names[0], labels[0], "reference", reader=base_reader))
+        tasks.insert(0, TaskInput(task_names[0], ZeroDelta(base_reader, labels[0])))
     _attach_masks(tasks, masks or {}, labels)
     if material_masks:
         _attach_material_masks(tasks)
@@ -280,13 +254,6 @@ def _open_store(item: Any) -> Any:
     return open_checkpoint(item)
 
 
-def _task_input(v: Any) -> TaskInput:
-    if v.reader is None:
-        return TaskInput(v.name, v.label, "vector", vector=v.vector, metadata=v.metadata)
-    kind = "stored" if v.is_task_vector_file else "finetuned"
-    return TaskInput(v.name, v.label, kind, reader=v.reader, metadata=v.metadata)
-
-
 def _attach_masks(tasks: list[TaskInput], masks: Mapping[str, Any], labels: Sequence[str]) -> None:
     for spec, source in masks.items():
         index = _task_index(str(spec), tasks, labels)
@@ -300,7 +267,7 @@ def _attach_material_masks(tasks: list[TaskInput]) -> None:
 
     for t in tasks:
         record = read_provenance(t.metadata) or {}
-        if t.mask is not None or not t.minus_base or record.get("kind") != "material":
+        if t.mask is not None or t.source.finetuned is None or record.get("kind") != "material":
             continue
         path = Path(t.label)
         mask = path.with_name(f"{record.get('task') or path.name.split('.')[0]}.mask.safetensors")
@@ -384,11 +351,10 @@ def _copied_reasons(
 
 def _check_shapes(inputs: InputSet) -> None:
     for t in inputs.tasks:
-        if t.zero:
-            continue
+        if t.kind == "reference":
+            continue  # the base itself
         for key in inputs.keys:
-            shape = t.vector.shape(key) if t.vector is not None else t.reader.shape(key)
-            check_shape(key, shape, inputs.shape(key), t.label, inputs.base_label)
+            check_shape(key, t.source.shape(key), inputs.shape(key), t.label, inputs.base_label)
 
 
 def _check_masks(inputs: InputSet) -> None:
@@ -405,7 +371,8 @@ def _nonfloat_disagreements(inputs: InputSet) -> list[str]:
             continue
         value = inputs.base.get_tensor(key)
         for t in inputs.tasks:
-            if t.minus_base and key in t.reader.keys() and not torch.equal(t.reader.get_tensor(key), value):
+            ft = t.source.finetuned
+            if ft is not None and key in ft.keys() and not torch.equal(ft.get_tensor(key), value):
                 differ.append(key)
                 break
     if differ:

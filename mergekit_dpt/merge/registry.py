@@ -1,22 +1,7 @@
 """The one registry of merge methods, and the plugin entry-point group ``mergekit_dpt.methods``.
 
-A method is a :class:`MethodSpec`: a name, a typed parameter dataclass (:mod:`.params`), and small
-functions on plain tensors:
-
-* ``combine(base, deltas, weights, params, stats) -> merged delta`` of one tensor: ``base`` is
-  theta_0 (or None), ``deltas`` one task vector per task (already restricted to its DPT mask,
-  prepared, and trimmed to its top-K selection when the method asked for one), ``stats`` a
-  :class:`.context.TensorStats`. The engine adds theta_0, casts and writes the result;
-* ``stats(params, num_tasks) -> Request`` (optional): the whole-model statistics the engine
-  computes in streaming passes (a global top-K selection per task, the TIES majority sign);
-* ``prepare(delta, task, params) -> delta`` (optional): one task's delta of one tensor, e.g.
-  DARE's random drop or T-Switch's binarisation; runs before any statistic sees the delta.
-
-``elementwise=True`` promises that ``combine`` treats every coordinate on its own; the engine may
-then call it on flat slices of the tensors to bound its memory (a slice gives exactly the entries
-the whole tensor would). Otherwise ``combine`` gets whole tensors in the parameter's shape.
-
-Third-party packages add methods without touching this code::
+A method is a :class:`~mergekit_dpt.merge.spec.MethodSpec` (see :mod:`.spec`). Third-party packages
+add methods without touching this code::
 
     # pyproject.toml of the plugin
     [project.entry-points."mergekit_dpt.methods"]
@@ -28,66 +13,16 @@ Plugins are imported only when their name is asked for; a plugin whose name is t
 from __future__ import annotations
 
 import functools
-import re
-from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass
+from collections.abc import Iterable
 from importlib import metadata
-from typing import TYPE_CHECKING, Any
-
-import torch
 
 from mergekit_dpt.errors import ParameterError
-from mergekit_dpt.merge.params import schema
-from mergekit_dpt.merge.stats import NO_REQUEST, Request
-
-if TYPE_CHECKING:
-    from mergekit_dpt.merge.context import TaskTensor, TensorStats
+from mergekit_dpt.merge.spec import Check, Combine, MethodSpec, Prepare, Stats, check_spec
 
 ENTRY_POINT_GROUP = "mergekit_dpt.methods"
-_NAME = re.compile(r"^[a-z][a-z0-9_]*$")
 
-Combine = Callable[[torch.Tensor | None, Sequence[torch.Tensor], tuple[float, ...], Any, "TensorStats"], torch.Tensor]
-Prepare = Callable[[torch.Tensor, "TaskTensor", Any], torch.Tensor]
-Stats = Callable[[Any, int], "Request"]
-Validate = Callable[[Any, tuple[float, ...]], None]
-
-
-@dataclass(frozen=True)
-class MethodSpec:
-    """A registered merge method (see the module docstring)."""
-
-    name: str
-    summary: str  # one line, shown by ``dptmerge methods list``
-    reference: str  # paper and reference code
-    params: type  # a frozen dataclass declared with params.param()
-    combine: Combine
-    prepare: Prepare | None = None
-    stats: Stats | None = None
-    needs_base: bool = True  # False: without --base the first input serves as the reference point
-    uses_seed: bool = False
-    validate: Validate | None = None  # cross-parameter checks, given the task weights
-    requires_masks: Callable[[Any], bool] | None = None  # True: every task needs a --mask
-    material_masks: Callable[[Any], bool] | None = None  # True: DPT materials bring their <task>.mask file
-    elementwise: bool = False  # True: combine treats coordinates independently (the engine may slice)
-
-    def request(self, params: Any, num_tasks: int) -> Request:
-        return self.stats(params, num_tasks) if self.stats is not None else NO_REQUEST
-
-
-def check_spec(spec: object, where: str = "") -> MethodSpec:
-    """``spec`` if it is a well-formed MethodSpec, else ParameterError saying what is wrong."""
-    label = where or repr(spec)
-    if not isinstance(spec, MethodSpec):
-        raise ParameterError(f"{label} is a {type(spec).__name__}, not a mergekit_dpt.merge.MethodSpec")
-    if not _NAME.match(spec.name):
-        raise ParameterError(f"{label}: method name {spec.name!r} must be lower-case letters, digits and '_'")
-    try:
-        schema(spec.params)
-    except TypeError as exc:
-        raise ParameterError(f"{label}: invalid parameter schema: {exc}") from exc
-    if not callable(spec.combine):
-        raise ParameterError(f"{label}: combine must be callable")
-    return spec
+__all__ = ["ENTRY_POINT_GROUP", "Check", "Combine", "MethodSpec", "Prepare", "Registry", "Stats", "check_spec",
+           "default_registry", "get_method", "method_names", "register"]
 
 
 class Registry:

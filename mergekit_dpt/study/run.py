@@ -150,9 +150,9 @@ def analysis_stage(ws: Workspace, plain: Materials, dpt: Materials) -> dict[str,
     ks = list(ws.cfg.analysis_k)
     with ws.reporter.stage("skill-conflict analysis", bar=False) as stage:
         reports = {
-            "plain": analyze([plain.plan, plain.pred], base=plain.base, names=["plan", "pred"], k=ks),
-            "dpt": analyze([dpt.plan, dpt.pred], base=dpt.base, names=["plan", "pred"], k=ks),
-            "dpt_count_zeros": analyze([dpt.plan, dpt.pred], base=dpt.base, names=["plan", "pred"], k=ks,
+            "plain": analyze(plain.base, [plain.plan, plain.pred], names=["plan", "pred"], k=ks),
+            "dpt": analyze(dpt.base, [dpt.plan, dpt.pred], names=["plan", "pred"], k=ks),
+            "dpt_count_zeros": analyze(dpt.base, [dpt.plan, dpt.pred], names=["plan", "pred"], k=ks,
                                        count_zeros=True),
         }
         lo, hi = ks[0], ks[-1]

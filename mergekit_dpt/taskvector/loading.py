@@ -3,6 +3,8 @@ task-vector files (recognised from the metadata ``dptmerge extract`` writes)."""
 
 from __future__ import annotations
 
+import itertools
+import math
 import os
 import warnings
 from collections.abc import Mapping, Sequence
@@ -10,11 +12,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import torch
+
+from mergekit_dpt.adapters import is_adapter, open_adapter
 from mergekit_dpt.checks import check_keys, check_shape, filter_keys
 from mergekit_dpt.errors import BaseMismatchError, CheckpointError, KeyMismatchError, ParameterError, format_names
-from mergekit_dpt.provenance import read_provenance
-from mergekit_dpt.taskvector.stores import TensorStore, floating_keys, store_label
-from mergekit_dpt.taskvector.vector import TaskVector
+from mergekit_dpt.provenance import base_identity, read_provenance
+from mergekit_dpt.taskvector.deltas import DeltaSource, FinetunedDelta, StoredDelta
+from mergekit_dpt.taskvector.stores import TensorStore, store_label
+from mergekit_dpt.taskvector.vector import TaskVector, VectorDelta
 
 TASK_VECTOR_KIND = "task_vector"
 PathLike = str | os.PathLike[str]
@@ -22,14 +28,22 @@ PathLike = str | os.PathLike[str]
 
 @dataclass(frozen=True)
 class LoadedVector:
-    """One input, as a task vector, with where it came from."""
+    """One input: its delta source, the same as a task vector, and its metadata."""
 
     name: str
-    vector: TaskVector
-    label: str  # the file, for error messages
+    source: DeltaSource
+    vector: TaskVector  # the source as a task vector (``info`` records tensors only one side holds)
     metadata: Mapping[str, str]
-    is_task_vector_file: bool
-    reader: Any = None  # the checkpoint (or DictStore) the input was read from; None for TaskVector inputs
+
+    @property
+    def label(self) -> str:
+        """The file (or ``<state dict N>``), for messages."""
+        return self.source.label
+
+    @property
+    def reader(self) -> Any:
+        """The checkpoint (or DictStore) the input is read from; None for TaskVector inputs."""
+        return self.source.store
 
 
 @dataclass(frozen=True)
@@ -38,17 +52,6 @@ class LoadedInputs:
     keys: list[str]  # tensor names analysed / merged (common to every input)
     skipped: list[str] = field(default_factory=list)  # names left out by allow_missing
     base: Any = None  # the base reader, when one was given
-
-
-def base_identity(reader: Any) -> dict[str, Any]:
-    """What a task-vector file records about its base, to recognise it later."""
-    return {
-        "path": str(reader.path),
-        "name": Path(reader.path).name,
-        "num_params": reader.num_params(),
-        "header_sha256": reader.header_sha256(),
-        "fingerprint": reader.fingerprint(),
-    }
 
 
 def is_task_vector(metadata: Mapping[str, str]) -> bool:
@@ -102,31 +105,76 @@ def load_inputs(
     labels = [_label(item, n) for n, item in enumerate(inputs)]
     task_names = list(names) if names is not None else default_names(labels)
     base_reader = _open(base, "<base>") if base is not None else None
-    loaded = []
-    for name, item, label in zip(task_names, inputs, labels):
-        if isinstance(item, TaskVector):
-            loaded.append(LoadedVector(name, item, label, {}, False))
-            continue
-        reader = _open(item, label)
-        meta = reader.metadata()
-        if is_task_vector(meta) or (task_vectors and base_reader is None):
-            if base_reader is not None:
-                check_base(read_provenance(meta), base_reader, label)
-            loaded.append(LoadedVector(name, TaskVector.from_store(reader), label, meta, True, reader))
-        elif base_reader is None:
-            raise CheckpointError(
-                f"{label} is not a task vector (it has no mergekit_dpt task-vector metadata). Pass --base BASE "
-                f"to use fine-tuned checkpoints, make one with 'dptmerge extract', or pass --task-vectors "
-                f"if the file holds task vectors written by another tool"
-            )
-        else:
-            loaded.append(LoadedVector(name, _diff_vector(base_reader, reader), label, meta, False, reader))
+    loaded = [_load_one(name, item, label, base_reader, task_vectors)
+              for name, item, label in zip(task_names, inputs, labels)]
+    if base_reader is None and not task_vectors:
+        _refuse_finetunes([v for v in loaded if v.source.kind == "stored" and not is_task_vector(v.metadata)])
     _warn_duplicates(loaded)
     keys, skipped = _common_keys(loaded, allow_missing)
     tied = _aliases(base_reader, loaded)
     keys = filter_keys([k for k in keys if k not in tied], include, exclude)  # a tied weight counts once
     _check_shapes(loaded, keys)
     return LoadedInputs(loaded, keys, skipped, base_reader)
+
+
+def _load_one(name: str, item: Any, label: str, base: Any, task_vectors: bool) -> LoadedVector:
+    """One input as a delta source: a TaskVector, a task-vector file, or a fine-tune of ``base``."""
+    if isinstance(item, TaskVector):
+        return LoadedVector(name, VectorDelta(item, label), item, {})
+    if isinstance(item, (str, os.PathLike)) and is_adapter(item):
+        return _load_adapter(name, item, label, base)
+    reader = _open(item, label)
+    meta = reader.metadata()
+    if is_task_vector(meta) or base is None:  # without a base, files are task vectors (see _refuse_finetunes)
+        if base is not None:
+            check_base(read_provenance(meta), base, label)
+        source: DeltaSource = StoredDelta(reader, label)
+        return LoadedVector(name, source, TaskVector.from_source(source), meta)
+    source = FinetunedDelta(reader, base, label)
+    return LoadedVector(name, source, _diff_vector(base, reader, source), meta)
+
+
+FINETUNE_RATIO = 0.5  # ||a - b|| / ||a|| below this on the sample: two fine-tunes of one base
+_SAMPLE_TENSORS, _SAMPLE_VALUES = 16, 1 << 16
+
+
+def _refuse_finetunes(plain: Sequence[LoadedVector]) -> None:
+    """Files without task-vector metadata are taken as task vectors, unless two of them look like
+    fine-tuned weights of one model: on a sample of tensors (the largest shared ones, their first
+    values) ||a - b|| is a small fraction of ||a||, which task vectors of different tasks rarely are."""
+    for first, other in itertools.pairwise(plain):
+        ratio = _distance_ratio(first.source.store, other.source.store)
+        if ratio is not None and ratio < FINETUNE_RATIO:
+            raise CheckpointError(
+                f"{first.label} and {other.label} look like fine-tuned weights of one model, not task vectors "
+                f"(on a sample of tensors, ||a - b|| is {ratio:.1%} of ||a||). Pass --base BASE (the model they "
+                f"were fine-tuned from), or --task-vectors if they really are task vectors")
+
+
+def _distance_ratio(a: Any, b: Any) -> float | None:
+    shared = [k for k in a.keys() if k in b.keys() and a.dtype(k).is_floating_point
+              and b.dtype(k).is_floating_point and tuple(a.shape(k)) == tuple(b.shape(k))]
+    shared.sort(key=lambda k: (-math.prod(a.shape(k)), k))
+    diff = norm = 0.0
+    for key in shared[:_SAMPLE_TENSORS]:
+        stop = min(math.prod(a.shape(key)), _SAMPLE_VALUES)
+        x = a.read_range(key, 0, stop).to(torch.float64)
+        y = b.read_range(key, 0, stop).to(torch.float64)
+        diff += float(torch.sum((x - y) ** 2))
+        norm += float(torch.sum(x * x))
+    if norm == 0.0 or not math.isfinite(diff + norm):
+        return None
+    return math.sqrt(diff / norm)
+
+
+def _load_adapter(name: str, path: PathLike, label: str, base: Any) -> LoadedVector:
+    """A PEFT adapter: a lazy store of its deltas over the base's tensors (formed one at a time)."""
+    if base is None:
+        raise CheckpointError(f"{label} is a PEFT adapter: its task vector is defined against the model it was "
+                              "trained on; pass --base BASE (that model's checkpoint)")
+    store = open_adapter(path, base)
+    source = StoredDelta(store, label)
+    return LoadedVector(name, source, TaskVector.from_source(source), store.metadata())
 
 
 def _warn_duplicates(loaded: Sequence[LoadedVector]) -> None:
@@ -173,14 +221,14 @@ def _open(item: Any, label: str) -> Any:
     return item
 
 
-def _diff_vector(base: TensorStore, finetuned: TensorStore) -> TaskVector:
-    """finetuned - base over the floating tensors both hold (names checked by the caller)."""
-    shared = sorted(set(floating_keys(base)) & set(floating_keys(finetuned)))
+def _diff_vector(base: TensorStore, finetuned: TensorStore, source: FinetunedDelta) -> TaskVector:
+    """finetuned - base over the floating tensors both hold (shapes checked; names by the caller)."""
+    for key in source.keys():
+        check_shape(key, finetuned.shape(key), base.shape(key), source.label, store_label(base))
     extra = sorted(set(finetuned.keys()) - set(base.keys()))
     missing = sorted(set(base.keys()) - set(finetuned.keys()))
-    vector = TaskVector.from_stores(base, finetuned, keys=shared)
-    vector.info.update({"missing_from_finetuned": missing, "not_in_base": extra})
-    return vector
+    return TaskVector.from_source(source, info={"base": store_label(base), "finetuned": source.label,
+                                                "missing_from_finetuned": missing, "not_in_base": extra})
 
 
 def _common_keys(loaded: Sequence[LoadedVector], allow_missing: bool) -> tuple[list[str], list[str]]:

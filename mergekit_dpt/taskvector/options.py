@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from mergekit_dpt.checks import compile_filters
+from mergekit_dpt.errors import ParameterError
 
 
 @dataclass(frozen=True)
@@ -36,6 +37,10 @@ class InputOptions:
     def replace(self, **changes: Any) -> InputOptions:
         return dataclasses.replace(self, **changes)
 
+    def overlay(self, other: InputOptions) -> InputOptions:
+        """These options with every field that ``other`` sets (differs from the default) taken from it."""
+        return self.replace(**_set_fields(other))
+
     def reading(self) -> dict[str, Any]:
         """The keyword arguments of :func:`mergekit_dpt.taskvector.loading.load_inputs`."""
         return {"base": self.base, "names": self.names, "task_vectors": self.task_vectors,
@@ -43,5 +48,30 @@ class InputOptions:
 
 
 FIELDS = tuple(f.name for f in dataclasses.fields(InputOptions))
+_DEFAULTS = InputOptions()
 
-__all__ = ["FIELDS", "InputOptions"]
+
+def _set_fields(options: InputOptions) -> dict[str, Any]:
+    return {name: getattr(options, name) for name in FIELDS if getattr(options, name) != getattr(_DEFAULTS, name)}
+
+
+def _same(a: object, b: object) -> bool:
+    return a is b or (not isinstance(a, Mapping) and a == b)  # state dicts are compared by identity
+
+
+def resolve(options: InputOptions | None, **given: Any) -> InputOptions:
+    """The options of a Python twin (``merge``, ``analyze``, ``extract``): ``options`` together with the
+    keyword arguments given beside it. A field set both ways to different values is a ParameterError."""
+    explicit = InputOptions(**given)
+    if options is None:
+        return explicit
+    if not isinstance(options, InputOptions):
+        raise ParameterError(f"options must be an InputOptions, got {type(options).__name__}")
+    set_both = _set_fields(options).keys() & _set_fields(explicit).keys()
+    clash = sorted(n for n in set_both if not _same(getattr(options, n), getattr(explicit, n)))
+    if clash:
+        raise ParameterError(f"{', '.join(clash)} given both in options= and as a keyword argument, with "
+                             "different values; give each once")
+    return options.overlay(explicit)
+
+__all__ = ["FIELDS", "InputOptions", "resolve"]

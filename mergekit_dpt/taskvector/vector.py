@@ -17,16 +17,16 @@ float32 (float64 stays float64).
 
 from __future__ import annotations
 
-import math
 import os
 from collections.abc import Iterator, Mapping, Sequence
-from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import torch
 
 from mergekit_dpt.checks import check_shape
 from mergekit_dpt.errors import KeyMismatchError, format_names
+from mergekit_dpt.taskvector.deltas import DeltaSource, FinetunedDelta, StoredDelta
 from mergekit_dpt.taskvector.stores import (
     Buffers,
     DictStore,
@@ -37,19 +37,7 @@ from mergekit_dpt.taskvector.stores import (
     store_label,
 )
 
-
-@dataclass(frozen=True)
-class _Diff:
-    finetuned: TensorStore
-    base: TensorStore
-
-
-@dataclass(frozen=True)
-class _Stored:
-    store: TensorStore
-
-
-_Term = tuple[float, "_Diff | _Stored"]
+_Term = tuple[float, "DeltaSource"]
 
 
 class TaskVector:
@@ -82,7 +70,7 @@ class TaskVector:
         for key in keys:
             check_shape(key, finetuned.shape(key), base.shape(key), f_label, b_label)
         shapes = {k: base.shape(k) for k in keys}
-        return cls([(1.0, _Diff(finetuned, base))], keys, shapes, {"base": b_label, "finetuned": f_label})
+        return cls([(1.0, FinetunedDelta(finetuned, base))], keys, shapes, {"base": b_label, "finetuned": f_label})
 
     @classmethod
     def from_state_dicts(
@@ -101,7 +89,19 @@ class TaskVector:
     def from_store(cls, store: TensorStore, info: Mapping[str, Any] | None = None) -> TaskVector:
         """A stored vector (every floating tensor of ``store`` is a component of tau)."""
         keys = floating_keys(store)
-        return cls([(1.0, _Stored(store))], keys, {k: store.shape(k) for k in keys}, info)
+        return cls([(1.0, StoredDelta(store))], keys, {k: store.shape(k) for k in keys}, info)
+
+    @classmethod
+    def from_source(cls, source: DeltaSource, keys: Sequence[str] | None = None,
+                    info: Mapping[str, Any] | None = None) -> TaskVector:
+        """The task vector of one :class:`~.deltas.DeltaSource` (over ``keys``, default all of its keys)."""
+        keys = list(source.keys() if keys is None else keys)
+        return cls([(1.0, source)], keys, {k: source.shape(k) for k in keys}, info)
+
+    @property
+    def sources(self) -> tuple[DeltaSource, ...]:
+        """The delta sources this vector combines (one for a vector read from one input)."""
+        return tuple(term for _, term in self._terms)
 
     @classmethod
     def from_dict(cls, tensors: Mapping[str, torch.Tensor]) -> TaskVector:
@@ -148,7 +148,7 @@ class TaskVector:
             raise KeyError(key)
         total: torch.Tensor | None = None
         for coef, term in self._terms:
-            part = _term_value(term, key)
+            part = term.value(key)
             if coef != 1.0:
                 part = part * coef
             total = part if total is None else _add(total, part)
@@ -158,24 +158,12 @@ class TaskVector:
 
     def compute_dtype(self, key: str) -> torch.dtype:
         """float64 if any input of ``key`` is float64, else float32 (reads headers only)."""
-        dtypes: list[torch.dtype] = []
-        for _, term in self._terms:
-            stores = (term.store,) if isinstance(term, _Stored) else (term.finetuned, term.base)
-            dtypes.extend(s.dtype(key) for s in stores)
-        return compute_dtype(*dtypes)
+        return compute_dtype(*(d for _, term in self._terms for d in term.dtypes(key)))
 
     def read_into(self, key: str, buffers: Buffers) -> torch.Tensor:
         """tau[key] computed into reusable ``buffers`` (the result is overwritten by the next call)."""
         if len(self._terms) == 1 and self._terms[0][0] == 1.0:
-            term = self._terms[0][1]
-            n = math.prod(self._shapes[key])
-            if isinstance(term, _Diff) and term.finetuned.dtype(key) == term.base.dtype(key) in _WIDE:
-                dtype = term.base.dtype(key)
-                ft = term.finetuned.get_tensor(key, out=buffers.get("a", n, dtype))
-                base = term.base.get_tensor(key, out=buffers.get("b", n, dtype))
-                return torch.sub(ft, base, out=ft)
-            if isinstance(term, _Stored) and term.store.dtype(key) in _WIDE:
-                return term.store.get_tensor(key, out=buffers.get("a", n, term.store.dtype(key)))
+            return self._terms[0][1].read_into(key, buffers)
         return self[key]
 
     def to_dict(self) -> dict[str, torch.Tensor]:
@@ -249,19 +237,6 @@ class TaskVector:
                 writer.write(key, self[key].to(dtype))
 
 
-_WIDE = (torch.float32, torch.float64)
-
-
-def _term_value(term: _Diff | _Stored, key: str) -> torch.Tensor:
-    if isinstance(term, _Stored):
-        t = term.store.get_tensor(key)
-        return t.to(compute_dtype(t.dtype))
-    ft = term.finetuned.get_tensor(key)
-    base = term.base.get_tensor(key)
-    wide = compute_dtype(ft.dtype, base.dtype)
-    return ft.to(wide) - base.to(wide)
-
-
 def _add(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     wide = compute_dtype(a.dtype, b.dtype)
     return a.to(wide) + b.to(wide)
@@ -285,3 +260,44 @@ class AppliedModel(Mapping[str, torch.Tensor]):
 
     def __len__(self) -> int:
         return len(self._base.keys())
+
+
+class VectorDelta:
+    """A :class:`~mergekit_dpt.taskvector.TaskVector` given as an input (in memory or lazy)."""
+
+    kind = "vector"
+    store = None
+    finetuned = None
+
+    def __init__(self, vector: TaskVector, label: str) -> None:
+        self.vector = vector
+        self.label = label
+        self._buffers = Buffers()
+
+    def keys(self) -> Sequence[str]:
+        return self.vector.keys()
+
+    def shape(self, key: str) -> tuple[int, ...]:
+        return self.vector.shape(key)
+
+    def dtypes(self, key: str) -> tuple[torch.dtype, ...]:
+        return (self.vector.compute_dtype(key),)
+
+    def value(self, key: str) -> torch.Tensor:
+        return self.vector[key]
+
+    def read_into(self, key: str, buffers: Buffers) -> torch.Tensor:
+        return self.vector.read_into(key, buffers)
+
+    def delta_into(self, key: str, out: torch.Tensor, base: torch.Tensor,
+                   stored: torch.Tensor | None = None) -> torch.Tensor:
+        return out.copy_(self.vector.read_into(key, self._buffers).reshape(-1))
+
+    def read_range(self, key: str, start: int, stop: int, base: TensorStore) -> None:
+        return None  # a lazy combination is not read in pieces
+
+    def files(self) -> list[Path]:
+        return []
+
+    def close(self) -> None:
+        return None

@@ -187,4 +187,4 @@ def test_provenance_keeps_the_command_without_the_tools_path(trio: tuple[Path, P
     assert outcome.exit_code == 0, outcome.stderr
     record = record_of(out)
     assert record["command"].startswith("dptmerge merge -m task_arithmetic")
-    assert record["method"] == "task_arithmetic" and record["inputs"][0]["header_sha256"]
+    assert record["method"] == "task_arithmetic" and record["inputs"][0]["fingerprint"]

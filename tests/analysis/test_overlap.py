@@ -20,7 +20,8 @@ PRED = {"layers.0.w": torch.tensor([-0.1, 8.5, -0.3, 0.2, 0.4]), "layers.1.w": t
 
 
 def _report(k=(20, 50), **kwargs):
-    return analyze([TaskVector.from_dict(PLAN), TaskVector.from_dict(PRED)], names=["plan", "pred"], k=k, **kwargs)
+    vectors = [TaskVector.from_dict(PLAN), TaskVector.from_dict(PRED)]
+    return analyze(None, vectors, names=["plan", "pred"], k=k, **kwargs)
 
 
 def test_hand_computed_overlap_and_groups() -> None:
@@ -95,7 +96,7 @@ def test_matches_independent_computation(num_tasks: int, seed: int, ks: tuple[fl
     shapes = {"a.0.w": (7, 3), "a.1.w": (11,), "emb": (5, 2)}
     vectors = [{n: torch.round(torch.randn(s, generator=gen) * 4) / 4 for n, s in shapes.items()}
                for _ in range(num_tasks)]
-    report = analyze([TaskVector.from_dict(v) for v in vectors], k=ks)
+    report = analyze(None, [TaskVector.from_dict(v) for v in vectors], k=ks)
     groups = {"a.0.w": "a.0", "a.1.w": "a.1", "emb": "emb"}
     for result in report.results:
         conflict, union, per_group = _brute(vectors, result.k, groups)
@@ -107,7 +108,7 @@ def test_matches_independent_computation(num_tasks: int, seed: int, ks: tuple[fl
 
 def test_cosine_and_sign_agreement() -> None:
     a = {"w": torch.tensor([1.0, 2.0, -3.0, 4.0])}
-    report = analyze([TaskVector.from_dict(a), TaskVector.from_dict({"w": -a["w"]})], k=(100,))
+    report = analyze(None, [TaskVector.from_dict(a), TaskVector.from_dict({"w": -a["w"]})], k=(100,))
     assert report.cosine[0][1] == pytest.approx(-1.0)
     assert report.results[0].pairs[0].sign_agreement == 0.0
 
@@ -126,11 +127,11 @@ def test_two_pass_analysis_equals_three_pass(num_tasks, seed, rule, scope, ks, d
     shapes = {"a.0.w": (40, 3), "a.1.w": (77,), "emb": (9,)}
     vectors = [TaskVector.from_dict({n: (torch.round(torch.randn(s, generator=gen) * 3) / 3).to(dtype)
                                      for n, s in shapes.items()}) for _ in range(num_tasks)]
-    fused = analyze(vectors, k=ks, rule=rule, scope=scope, method="fused", count_zeros=True).to_json()
-    three = analyze(vectors, k=ks, rule=rule, scope=scope, method="three_pass", count_zeros=True).to_json()
+    fused = analyze(None, vectors, k=ks, rule=rule, scope=scope, method="fused", count_zeros=True).to_json()
+    three = analyze(None, vectors, k=ks, rule=rule, scope=scope, method="three_pass", count_zeros=True).to_json()
     assert fused == three
-    auto = analyze(vectors, k=ks, rule=rule, scope=scope).to_json()  # zeros inactive: fused or fallback
-    assert auto == analyze(vectors, k=ks, rule=rule, scope=scope, method="three_pass").to_json()
+    auto = analyze(None, vectors, k=ks, rule=rule, scope=scope).to_json()  # zeros inactive: fused or fallback
+    assert auto == analyze(None, vectors, k=ks, rule=rule, scope=scope, method="three_pass").to_json()
 
 
 def test_untouched_coordinates_are_never_active() -> None:
@@ -141,10 +142,21 @@ def test_untouched_coordinates_are_never_active() -> None:
     b[40:80] = -torch.linspace(1, 2, 40)
     vectors = [TaskVector.from_dict({"w": a}), TaskVector.from_dict({"w": b})]
     for rule in ("exact_count", "exact_ge", "ties_reference"):
-        report = analyze(vectors, k=(10, 40, 50, 90, 100), rule=rule)
+        report = analyze(None, vectors, k=(10, 40, 50, 90, 100), rule=rule)
         assert [r.overlap_percent for r in report.results] == [0.0] * 5
         assert report.result(90).active == {"<task vector 0>": 40, "<task vector 1>": 40}
-        counted = analyze(vectors, k=(50,), rule=rule, count_zeros=True).results[0]
+        counted = analyze(None, vectors, k=(50,), rule=rule, count_zeros=True).results[0]
         assert counted.conflict > 0  # with --count-zeros, the zero ties fill the masks and collide
-    three = analyze(vectors, k=(10, 50), method="three_pass").to_json()
-    assert three == analyze(vectors, k=(10, 50)).to_json()
+    three = analyze(None, vectors, k=(10, 50), method="three_pass").to_json()
+    assert three == analyze(None, vectors, k=(10, 50)).to_json()
+
+
+def test_the_base_comes_first_as_in_merge_and_extract():
+    import pytest
+
+    from mergekit_dpt.errors import ParameterError
+
+    vectors = [TaskVector.from_dict(PLAN), TaskVector.from_dict(PRED)]
+    with pytest.raises(ParameterError, match="the base comes first"):
+        analyze(vectors, vectors)  # the old order, analyze(inputs, base=...), is refused with the new one
+    assert analyze(None, vectors, k=(50,)).to_json() == analyze(inputs=vectors, base=None, k=(50,)).to_json()

@@ -105,7 +105,7 @@ def test_error_paths_exit_1_naming_file_and_tensor(files: dict[str, Path]) -> No
     run("analyze", "--base", files["base"], bad, files["pred"], "--allow-nonfinite")
     _expect_error(["analyze", "--base", files["base"], files["plan"], files["pred"], "--k", "0,10"], "outside")
     _expect_error(["analyze", "--base", files["base"], files["plan"], files["pred"], "--k", "150"], "outside")
-    _expect_error(["analyze", files["plan"], files["pred"]], "not a task vector", "--base")
+    _expect_error(["analyze", files["plan"], files["pred"]], "look like fine-tuned weights", "--base")
 
 
 def test_task_vector_with_another_base_is_refused(files: dict[str, Path]) -> None:

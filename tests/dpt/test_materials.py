@@ -78,7 +78,7 @@ def test_save_writes_materials_masks_record_and_log(tmp_path: Path) -> None:
 def test_analysis_of_materials_finds_no_overlap(tmp_path: Path) -> None:
     _, result = _run(tmp_path, allocation={"a": 0.4, "b": 0.4})
     paths = result.save(tmp_path / "out")  # type: ignore[attr-defined]
-    report = analyze([paths["a"], paths["b"]], base=paths["base"], k=(1, 10, 25), include=r"^trunk\.")
+    report = analyze(paths["base"], [paths["a"], paths["b"]], k=(1, 10, 25), include=r"^trunk\.")
     assert report.group_source == "metadata"
     assert all(r.conflict == 0 for r in report.results)
 

@@ -8,6 +8,7 @@ from typing import Any
 import torch
 
 from mergekit_dpt.merge import merge
+from tests import helpers
 from tests.helpers import perturb, write
 
 __all__ = [
@@ -44,13 +45,8 @@ def merged_w(method: str, taus: list[list[float]] | None = None, theta0: list[fl
 
 
 def random_model(seed: int, num_layers: int = 3, width: int = 16) -> dict[str, torch.Tensor]:
-    gen = torch.Generator().manual_seed(seed)
-    model = {"embed.weight": torch.randn(20, width, generator=gen)}
-    for i in range(num_layers):
-        model[f"layers.{i}.attn.weight"] = torch.randn(width, width, generator=gen)
-        model[f"layers.{i}.norm.weight"] = torch.randn(width, generator=gen)
-    model["head.weight"] = torch.randn(4, width, generator=gen)
-    return model
+    """The merge tests' model: :func:`tests.helpers.random_model` with three blocks and embeddings as wide."""
+    return helpers.random_model(seed, num_layers=num_layers, width=width, embed_width=width)
 
 
 def checkpoint_set(folder: Path, seed: int = 0, **kwargs: Any) -> tuple[Path, Path, Path]:

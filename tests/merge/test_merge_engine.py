@@ -121,7 +121,8 @@ def test_include_exclude_and_metadata(tmp_path: Path) -> None:
     assert record["parameters"]["k"] == [20.0, 20.0] and record["version"]
     assert record["copied_from_base"]["excluded"] == [f"layers.{i}.norm.weight" for i in range(3)]
     first = record["inputs"][0]
-    assert first["path"] == str(plan) and first["size"] == plan.stat().st_size and len(first["header_sha256"]) == 64
+    assert first["path"] == str(plan) and first["size"] == plan.stat().st_size and len(first["fingerprint"]) == 64
+    assert record["base"]["fingerprint"] != first["fingerprint"]  # the content, not only names and shapes
     assert record["statistics"]["selections"]["trim"][0]["k"] > 0
 
 

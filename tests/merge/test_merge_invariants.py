@@ -27,11 +27,14 @@ IDENTITY: dict[str, dict] = {
     "breadcrumbs": {"k": 100, "gamma": 0, "lam": 1.0, "weights": HALF},
     "della": {"density": 1.0, "epsilon": 0.0, "lam": 1.0},
     "consensus": {"weights": HALF},
+    "nuslerp": {"weights": HALF},
+    "multislerp": {"weights": HALF},
+    "model_stock": {},
 }
 
 
 def test_every_method_has_an_identity_setting() -> None:
-    assert set(IDENTITY) | {"tswitch"} == set(method_names())
+    assert set(IDENTITY) | {"tswitch", "slerp", "passthrough"} == set(method_names())  # slerp: one input
 
 
 @pytest.mark.parametrize("method", sorted(IDENTITY))
@@ -55,11 +58,12 @@ CHUNKED = {"ties": {"k": 20}, "sparse": {"k": 10, "overlap": "mean"}, "dare_ties
 def test_the_engine_chunk_size_never_changes_a_result(method: str, monkeypatch: pytest.MonkeyPatch) -> None:
     model = random_model(0, num_layers=2, width=40)  # 800-entry tensors: several chunks of 96
     plan, pred = perturb(model, 1), perturb(model, 2)
-    params = {"seed": 5, "weights": [1.0, 0.7], **CHUNKED.get(method, {})}
-    one_chunk = merge(method, model, [plan, pred], **params).to_dict()
+    inputs = [plan] if method == "slerp" else [plan, pred]  # slerp interpolates with one other model
+    params = {"seed": 5, "weights": [1.0, 0.7][:len(inputs)], **CHUNKED.get(method, {})}
+    one_chunk = merge(method, model, inputs, **params).to_dict()
     monkeypatch.setattr(selection, "CHUNK", 96)
     monkeypatch.setattr(steps, "ROW_BLOCK", 96)
-    many_chunks = merge(method, model, [plan, pred], **params).to_dict()
+    many_chunks = merge(method, model, inputs, **params).to_dict()
     assert _equal(one_chunk, many_chunks)  # bit for bit
 
 

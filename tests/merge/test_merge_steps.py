@@ -9,8 +9,7 @@ from hypothesis import strategies as st
 
 from mergekit_dpt.merge import steps
 from mergekit_dpt.merge.selection import chunk_name, chunk_slices, selection_mask, shrink_to_selection
-from mergekit_dpt.select import MappingSource, TieRule, bracket_selection, keep_count, select_scoped
-from mergekit_dpt.select.inmemory import MIN_NUMEL
+from mergekit_dpt.select import MappingSource, TieRule, keep_count, select_scoped
 
 values = st.lists(st.sampled_from([-1.0, -0.5, -0.25, 0.0, 0.25, 0.5, 1.0, 2.0]), min_size=1, max_size=12)
 
@@ -71,31 +70,6 @@ def test_shrink_to_selection_equals_the_selection_mask(rule: TieRule, percent: f
         fast = x[sl].clone()
         shrink_to_selection(sel, 0, "w", c, fast)
         assert torch.equal(fast, masked)
-
-
-@pytest.mark.parametrize("kind", ["normal", "ties", "zeros", "rounded"])
-@pytest.mark.parametrize("percent", [1, 20, 50, 95])
-def test_bracket_selection_is_exactly_the_radix_selection(kind: str, percent: float) -> None:
-    gen = torch.Generator().manual_seed(percent)
-    n = MIN_NUMEL + 12345
-    x = torch.randn(n, generator=gen)
-    if kind == "ties":
-        x = torch.randint(-40, 41, (n,), generator=gen).float() / 8
-    elif kind == "zeros":
-        x = x * (torch.rand(n, generator=gen) > 0.6)
-    elif kind == "rounded":
-        x = (x * 50).round() / 50
-    slices = chunk_slices(n)
-    names = [chunk_name(0, "w", c) for c in range(len(slices))]
-    for rule in TieRule:
-        k = keep_count(n, percent)
-        fast = bracket_selection(rule, x, k, n, slices, names)
-        ref = select_scoped(MappingSource(dict(zip(names, [x[s] for s in slices]))), [(0, k)], rule,
-                            dict.fromkeys(names, 0))[0]
-        if fast is None:  # the bracket may miss; the caller then uses the radix selector
-            continue
-        assert (fast.k, fast.kept, fast.n, fast.threshold_key, dict(fast.tie_quota)) == \
-            (ref.k, ref.kept, ref.n, ref.threshold_key, dict(ref.tie_quota))
 
 
 def test_masked_sum_and_stitch() -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import shutil
 from pathlib import Path
 
@@ -35,3 +36,27 @@ def test_llama_folder_round_trip(tmp_path: Path) -> None:
         name = "model.layers.0.mlp.down_proj.weight"
         assert torch.equal(model.state_dict()[name], merged.get_tensor(name))
     assert model(torch.tensor([[1, 2, 3]])).logits.shape == (1, 3, 100)
+    auto, info = transformers.AutoModelForCausalLM.from_pretrained(tmp_path / "merged", output_loading_info=True)
+    assert not info["missing_keys"] and not info["unexpected_keys"], info
+    assert torch.isfinite(auto(torch.tensor([[4, 5]])).logits).all()
+
+
+@pytest.mark.slow
+def test_a_cast_says_its_dtype_in_config_json(tmp_path: Path) -> None:
+    """--dtype bfloat16 into a folder: config.json says bfloat16, so from_pretrained keeps bf16 tensors."""
+    transformers = pytest.importorskip("transformers")
+    config = transformers.LlamaConfig(hidden_size=16, intermediate_size=32, num_hidden_layers=1,
+                                      num_attention_heads=2, num_key_value_heads=2, vocab_size=50)
+    torch.manual_seed(0)
+    transformers.LlamaForCausalLM(config).save_pretrained(tmp_path / "base", safe_serialization=True)
+    shutil.copytree(tmp_path / "base", tmp_path / "ft")
+    write_merge("task_arithmetic", tmp_path / "base", [tmp_path / "ft"], tmp_path / "bf16", dtype="bfloat16")
+    written = json.loads((tmp_path / "bf16" / "config.json").read_text())
+    source = json.loads((tmp_path / "base" / "config.json").read_text())
+    keys = [k for k in ("torch_dtype", "dtype") if k in source]
+    assert keys and all(written[k] == "bfloat16" for k in keys)
+    assert {k: v for k, v in written.items() if k not in keys} == {k: v for k, v in source.items() if k not in keys}
+    model, info = transformers.AutoModelForCausalLM.from_pretrained(tmp_path / "bf16", output_loading_info=True)
+    assert not info["missing_keys"] and not info["unexpected_keys"]
+    assert next(model.parameters()).dtype == torch.bfloat16
+    assert json.loads((tmp_path / "base" / "config.json").read_text()) == source  # the input is untouched

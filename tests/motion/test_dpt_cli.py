@@ -51,7 +51,7 @@ def test_motion_dpt_command(tmp_path: Path) -> None:
     untouched = ~plan_mask["global_former.layers.0.attn.c_attn.weight"]
     assert torch.equal(plan.state_dict()["global_former.layers.0.attn.c_attn.weight"][untouched],
                        base.state_dict()["global_former.layers.0.attn.c_attn.weight"][untouched])
-    report = analyze([out / "plan.safetensors", out / "pred.safetensors"], base=out / "base.safetensors",
+    report = analyze(out / "base.safetensors", [out / "plan.safetensors", out / "pred.safetensors"],
                      k=(1, 10, 25, 50), include=r"^(embed|local_former|global_former)\.")
     assert [r.overlap_percent for r in report.results] == [0.0, 0.0, 0.0, 0.0]
     assert report.group_source == "metadata" and "L0" in report.group_order

@@ -18,7 +18,7 @@ import torch
 from mergekit_dpt.merge import steps
 from mergekit_dpt.merge.context import TensorStats
 from mergekit_dpt.merge.params import param, task_value
-from mergekit_dpt.merge.registry import MethodSpec
+from mergekit_dpt.merge.spec import MethodSpec
 from mergekit_dpt.merge.stats import NO_REQUEST, Request, TopK
 from mergekit_dpt.select import TieRule
 

@@ -22,7 +22,7 @@ from mergekit_dpt.merge.context import TaskTensor, TensorStats
 from mergekit_dpt.merge.methods.linear import check_weight_sum
 from mergekit_dpt.merge.methods.ties import RULES, elect_and_merge, k_param, trim_request, zero_sign
 from mergekit_dpt.merge.params import PerTask, param, task_value
-from mergekit_dpt.merge.registry import MethodSpec
+from mergekit_dpt.merge.spec import MethodSpec
 from mergekit_dpt.merge.stats import Request
 
 REFERENCE = "Yu et al., 'Language Models are Super Mario' (DARE), ICML 2024 (arXiv 2311.03099); yule-BUAA/MergeLM."
@@ -121,7 +121,7 @@ DARE_LINEAR = MethodSpec(
     prepare=dare_prepare,
     uses_seed=True,
     elementwise=True,
-    validate=lambda p, w: check_weight_sum(p.normalize, w),
+    check=lambda p, w: check_weight_sum(p.normalize, w),
 )
 DARE_TASK_ARITHMETIC = MethodSpec(
     name="dare_task_arithmetic",
@@ -132,7 +132,7 @@ DARE_TASK_ARITHMETIC = MethodSpec(
     prepare=dare_prepare,
     uses_seed=True,
     elementwise=True,
-    validate=lambda p, w: check_weight_sum(p.normalize, w),
+    check=lambda p, w: check_weight_sum(p.normalize, w),
 )
 DARE_TIES = MethodSpec(
     name="dare_ties",

@@ -11,7 +11,7 @@ from mergekit_dpt.errors import ParameterError
 from mergekit_dpt.merge import steps
 from mergekit_dpt.merge.context import TensorStats
 from mergekit_dpt.merge.params import param
-from mergekit_dpt.merge.registry import MethodSpec
+from mergekit_dpt.merge.spec import MethodSpec
 
 
 @dataclass(frozen=True)
@@ -46,7 +46,7 @@ LINEAR = MethodSpec(
     params=LinearParams,
     combine=linear_combine,
     needs_base=False,
-    validate=lambda p, w: check_weight_sum(p.normalize, w),
+    check=lambda p, w: check_weight_sum(p.normalize, w),
     elementwise=True,
 )
 
@@ -69,7 +69,7 @@ TASK_ARITHMETIC = MethodSpec(
     reference="Ilharco et al., 'Editing models with task arithmetic', ICLR 2023; mlfoundations/task_vectors.",
     params=TaskArithmeticParams,
     combine=task_arithmetic_combine,
-    validate=lambda p, w: check_weight_sum(p.normalize, w),
+    check=lambda p, w: check_weight_sum(p.normalize, w),
     elementwise=True,
 )
 

@@ -25,7 +25,7 @@ from mergekit_dpt.merge import steps
 from mergekit_dpt.merge.context import TensorStats
 from mergekit_dpt.merge.methods.ties import RULES, k_param
 from mergekit_dpt.merge.params import param, per_task
-from mergekit_dpt.merge.registry import MethodSpec
+from mergekit_dpt.merge.spec import MethodSpec
 from mergekit_dpt.merge.stats import Request, TopK
 from mergekit_dpt.select import TieRule
 
@@ -75,7 +75,7 @@ SPARSE = MethodSpec(
     params=SparseParams,
     combine=sparse_combine,
     stats=sparse_stats,
-    material_masks=lambda p: p.dpt_masks == "auto",
+    check=lambda p, w: "material_masks" if p.dpt_masks == "auto" else None,
     elementwise=True,
 )
 
@@ -108,7 +108,7 @@ LOCALIZE_STITCH = MethodSpec(
     params=LocalizeStitchParams,
     combine=localize_combine,
     stats=localize_stats,
-    requires_masks=lambda p: p.localize == "mask",
+    check=lambda p, w: "masks" if p.localize == "mask" else None,
     elementwise=True,
 )
 

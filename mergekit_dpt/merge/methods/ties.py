@@ -21,7 +21,7 @@ import torch
 from mergekit_dpt.merge import steps
 from mergekit_dpt.merge.context import TensorStats
 from mergekit_dpt.merge.params import PerTask, param, per_task
-from mergekit_dpt.merge.registry import MethodSpec
+from mergekit_dpt.merge.spec import MethodSpec
 from mergekit_dpt.merge.stats import Request, TopK
 from mergekit_dpt.select import TieRule
 
@@ -46,6 +46,9 @@ class TiesParams:
         choices=steps.MERGE_MODES)
     lam: float = param(1.0, "scaling coefficient lambda (FusionBench uses 0.3 with disjoint=sum)", name="lambda")
     min_keep: int = param(0, "per-tensor scope: keep at least this many entries per tensor (mergekit: 1)", low=0)
+    elect: str = param("weighted", "sign election and divisor: on the weighted deltas, divided by the summed "
+        "weights (TIES, mergekit), or unweighted, divided by the count of agreeing tasks (PEFT)",
+        choices=("weighted", "unweighted"))
 
 
 def trim_request(k: PerTask, rule: str, scope: str, min_keep: int, num_tasks: int) -> TopK | None:
@@ -62,11 +65,15 @@ def zero_sign(choice: str, stats: TensorStats) -> float:
 
 
 def elect_and_merge(deltas: Sequence[torch.Tensor], weights: Sequence[float], zero: float,
-                    disjoint: str) -> torch.Tensor:
-    """Elect the sign of sum_t w_t tau_t, then merge the agreeing entries (TIES steps 2 and 3)."""
+                    disjoint: str, elect: str = "weighted") -> torch.Tensor:
+    """Elect the sign of sum_t w_t tau_t, then merge the agreeing entries (TIES steps 2 and 3).
+
+    ``elect="unweighted"`` is PEFT's rule: the sign of sum_t tau_t, and the agreeing weighted entries
+    divided by how many tasks agree (the same as "weighted" when every weight is 1)."""
     weighted = [d if w == 1 else d * w for d, w in zip(deltas, weights)]
-    sign = steps.elect_sign(weighted, zero)
-    return steps.disjoint_merge(weighted, weights, sign, disjoint)
+    if elect == "weighted":
+        return steps.disjoint_merge(weighted, weights, steps.elect_sign(weighted, zero), disjoint)
+    return steps.disjoint_merge(weighted, (1.0,) * len(weights), steps.elect_sign(deltas, zero), disjoint)
 
 
 def ties_stats(p: TiesParams, num_tasks: int) -> Request:
@@ -77,7 +84,7 @@ def ties_stats(p: TiesParams, num_tasks: int) -> Request:
 def ties_combine(base: torch.Tensor | None, deltas: Sequence[torch.Tensor], weights: tuple[float, ...],
                  p: TiesParams, stats: TensorStats) -> torch.Tensor:
     """The deltas arrive trimmed to their top-K% (step 1, the engine's selection)."""
-    return elect_and_merge(deltas, weights, zero_sign(p.zero_sign, stats), p.disjoint) * p.lam
+    return elect_and_merge(deltas, weights, zero_sign(p.zero_sign, stats), p.disjoint, p.elect) * p.lam
 
 
 TIES = MethodSpec(

@@ -20,7 +20,7 @@ import torch
 from mergekit_dpt.merge import steps
 from mergekit_dpt.merge.context import TaskTensor, TensorStats
 from mergekit_dpt.merge.params import param, task_value
-from mergekit_dpt.merge.registry import MethodSpec
+from mergekit_dpt.merge.spec import MethodSpec
 from mergekit_dpt.select import MappingSource, TieRule, scope_sizes, select_scoped
 
 

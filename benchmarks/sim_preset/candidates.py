@@ -1,0 +1,11 @@
+"""Candidate presets, in the order written down (13:15 UTC, before any run)."""
+
+CANDIDATES = {
+    "c1": dict(robot_policy="ttc", robot_speed=0.8, yield_fraction=0.6, robot_repulsion=4.0,
+               robot_repulsion_range=0.6, robot_fov_weight=0.1),
+    "c2": dict(robot_policy="ttc", robot_speed=0.6, robot_max_accel=0.5, robot_clearance=0.6, robot_horizon=4.0,
+               yield_fraction=0.8, robot_repulsion=6.0, robot_repulsion_range=0.8, robot_fov_weight=0.1,
+               yield_slowdown=0.3),
+    "c3": dict(robot_policy="ttc", robot_speed=1.0, robot_max_accel=1.0, yield_fraction=0.5, robot_repulsion=4.0,
+               robot_repulsion_range=0.6, robot_fov_weight=0.1, noise=0.2),
+}
