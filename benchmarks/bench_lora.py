@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _measure import machine, python_cmd, run_measured
+from _measure import add_llama_arguments, machine, python_cmd, run_measured
 
 HERE = Path(__file__).resolve().parent
 TARGETS = ["q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj"]
@@ -85,11 +85,7 @@ print(json.dumps(rows))
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--hidden", type=int, default=1024)
-    ap.add_argument("--layers", type=int, default=12)
-    ap.add_argument("--intermediate", type=int, default=2816)
-    ap.add_argument("--vocab", type=int, default=32000)
-    ap.add_argument("--heads", type=int, default=16)
+    add_llama_arguments(ap)
     ap.add_argument("--rank", type=int, default=16)
     ap.add_argument("--repeats", type=int, default=1, help="interleaved runs per contestant (the median is reported)")
     ap.add_argument("--workdir", type=Path, default=HERE / "_work")

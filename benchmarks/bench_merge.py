@@ -34,17 +34,16 @@ from pathlib import Path
 from typing import Any
 
 HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+from _measure import add_llama_arguments  # noqa: E402
+
 TIME_RE = {"wall": re.compile(r"Elapsed \(wall clock\) time.*: (.+)"),
            "rss_kb": re.compile(r"Maximum resident set size \(kbytes\): (\d+)")}
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--hidden", type=int, default=1024)
-    ap.add_argument("--layers", type=int, default=12)
-    ap.add_argument("--intermediate", type=int, default=2816)
-    ap.add_argument("--vocab", type=int, default=32000)
-    ap.add_argument("--heads", type=int, default=16)
+    add_llama_arguments(ap)
     ap.add_argument("--workdir", type=Path, default=HERE / "_work")
     ap.add_argument("--mergekit-venv", type=Path, default=Path("/work/venv-mergekit"))
     ap.add_argument("--skip-mergekit", action="store_true")

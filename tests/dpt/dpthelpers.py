@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -66,3 +70,21 @@ def dataset(n: int = 64, d_in: int = 6, seed: int = 1) -> torch.utils.data.Tenso
 def bits_equal(a: torch.Tensor, b: torch.Tensor) -> bool:
     """Bit-for-bit equality (distinguishes -0.0 from 0.0, compares NaN payloads)."""
     return a.dtype == b.dtype and a.shape == b.shape and torch.equal(a.view(torch.int32), b.view(torch.int32))
+
+
+def torchrun(script: str, args: list[str], cwd: Path, attempts: int = 3) -> None:
+    """Launch ``script`` under ``torchrun --standalone --nproc_per_node=2`` (gloo, one thread per rank).
+
+    Only a failed launch (rendezvous, sockets on a loaded machine) is retried; a finished run is never
+    rerun, since its results are compared bit for bit."""
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).parents[2]), "OMP_NUM_THREADS": "1"}
+    if sys.platform.startswith("linux"):
+        env.setdefault("GLOO_SOCKET_IFNAME", "lo")
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", script, *args]
+    failures = []
+    for _ in range(attempts):
+        proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=240, cwd=cwd)
+        if proc.returncode == 0:
+            return
+        failures.append(f"exit {proc.returncode}:\n{proc.stdout[-2000:]}\n{proc.stderr[-4000:]}")
+    raise AssertionError("torchrun failed every time:\n" + "\n----\n".join(failures))

@@ -3,9 +3,6 @@ batches; only rank 0 writes."""
 
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import torch
@@ -14,24 +11,11 @@ from mergekit_dpt.dpt import distributed as ddp
 from mergekit_dpt.dpt import read_log
 from mergekit_dpt.io import open_checkpoint
 from tests.dpt import _dpt_child as child
-from tests.dpt.dpthelpers import bits_equal
+from tests.dpt.dpthelpers import bits_equal, torchrun
 
 
-def _torchrun(out: Path, cwd: Path, attempts: int = 3) -> None:
-    """Launch the 2-process run; a failed launch (rendezvous, sockets on a loaded machine) is retried,
-    a finished run is never rerun (its results are compared bit for bit)."""
-    env = {**os.environ, "PYTHONPATH": str(Path(child.__file__).parents[2]), "OMP_NUM_THREADS": "1"}
-    if sys.platform.startswith("linux"):
-        env.setdefault("GLOO_SOCKET_IFNAME", "lo")
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
-           child.__file__, str(out), "--ddp"]
-    failures = []
-    for _ in range(attempts):
-        proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=240, cwd=cwd)
-        if proc.returncode == 0:
-            return
-        failures.append(f"exit {proc.returncode}:\n{proc.stdout[-2000:]}\n{proc.stderr[-4000:]}")
-    raise AssertionError("torchrun failed every time:\n" + "\n----\n".join(failures))
+def _torchrun(out: Path, cwd: Path) -> None:
+    torchrun(child.__file__, [str(out), "--ddp"], cwd)
 
 
 def test_two_gloo_processes_equal_one_process(tmp_path: Path) -> None:

@@ -4,9 +4,6 @@ global batches, and parameters equal up to floating-point reduction order."""
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -17,7 +14,7 @@ from mergekit_dpt.dpt.sharding import FSDP, block_policy, parse_sharding, shard_
 from mergekit_dpt.errors import ParameterError
 from mergekit_dpt.io import open_checkpoint
 from tests.dpt import _fsdp_child as child
-from tests.dpt.dpthelpers import TinyNet, bits_equal, loss_a, loss_b
+from tests.dpt.dpthelpers import TinyNet, bits_equal, loss_a, loss_b, torchrun
 
 # The only allowed difference from one process: the order of floating-point sums. The reduce-scatter
 # averages the two ranks' gradients as (g0 + g1) / 2 while autograd accumulates g0 / 2 + g1 / 2 through
@@ -25,20 +22,8 @@ from tests.dpt.dpthelpers import TinyNet, bits_equal, loss_a, loss_b
 TOLERANCE = 1e-6
 
 
-def _torchrun(out: Path, cwd: Path, attempts: int = 3) -> None:
-    """Launch the 2-process run; only a failed launch (rendezvous, sockets) is retried."""
-    env = {**os.environ, "PYTHONPATH": str(Path(child.__file__).parents[2]), "OMP_NUM_THREADS": "1"}
-    if sys.platform.startswith("linux"):
-        env.setdefault("GLOO_SOCKET_IFNAME", "lo")
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
-           child.__file__, str(out)]
-    failures = []
-    for _ in range(attempts):
-        proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=240, cwd=cwd)
-        if proc.returncode == 0:
-            return
-        failures.append(f"exit {proc.returncode}:\n{proc.stdout[-2000:]}\n{proc.stderr[-4000:]}")
-    raise AssertionError("torchrun failed every time:\n" + "\n----\n".join(failures))
+def _torchrun(out: Path, cwd: Path) -> None:
+    torchrun(child.__file__, [str(out)], cwd)
 
 
 def _outside_mask_is_theta0(out: Path) -> None:

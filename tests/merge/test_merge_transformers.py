@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import shutil
 from pathlib import Path
+from typing import Any
 
 import pytest
 import torch
@@ -13,13 +14,18 @@ from mergekit_dpt.io import open_checkpoint, save_file
 from mergekit_dpt.merge import write_merge
 
 
+def _tiny_llama(folder: Path, **config: int) -> Any:
+    """A seeded LlamaForCausalLM saved as a Hugging Face folder; returns the transformers module."""
+    transformers = pytest.importorskip("transformers")
+    torch.manual_seed(0)
+    transformers.LlamaForCausalLM(transformers.LlamaConfig(**config)).save_pretrained(folder, safe_serialization=True)
+    return transformers
+
+
 @pytest.mark.slow
 def test_llama_folder_round_trip(tmp_path: Path) -> None:
-    transformers = pytest.importorskip("transformers")
-    config = transformers.LlamaConfig(hidden_size=32, intermediate_size=64, num_hidden_layers=2,
-                                      num_attention_heads=4, num_key_value_heads=4, vocab_size=100)
-    torch.manual_seed(0)
-    transformers.LlamaForCausalLM(config).save_pretrained(tmp_path / "base", safe_serialization=True)
+    transformers = _tiny_llama(tmp_path / "base", hidden_size=32, intermediate_size=64, num_hidden_layers=2,
+                               num_attention_heads=4, num_key_value_heads=4, vocab_size=100)
     with open_checkpoint(tmp_path / "base") as base:
         weights = {k: base.get_tensor(k) for k in base.keys()}
     for seed in (1, 2):
@@ -44,11 +50,8 @@ def test_llama_folder_round_trip(tmp_path: Path) -> None:
 @pytest.mark.slow
 def test_a_cast_says_its_dtype_in_config_json(tmp_path: Path) -> None:
     """--dtype bfloat16 into a folder: config.json says bfloat16, so from_pretrained keeps bf16 tensors."""
-    transformers = pytest.importorskip("transformers")
-    config = transformers.LlamaConfig(hidden_size=16, intermediate_size=32, num_hidden_layers=1,
-                                      num_attention_heads=2, num_key_value_heads=2, vocab_size=50)
-    torch.manual_seed(0)
-    transformers.LlamaForCausalLM(config).save_pretrained(tmp_path / "base", safe_serialization=True)
+    transformers = _tiny_llama(tmp_path / "base", hidden_size=16, intermediate_size=32, num_hidden_layers=1,
+                               num_attention_heads=2, num_key_value_heads=2, vocab_size=50)
     shutil.copytree(tmp_path / "base", tmp_path / "ft")
     write_merge("task_arithmetic", tmp_path / "base", [tmp_path / "ft"], tmp_path / "bf16", dtype="bfloat16")
     written = json.loads((tmp_path / "bf16" / "config.json").read_text())
