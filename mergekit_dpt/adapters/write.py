@@ -210,8 +210,7 @@ def _metadata(base: Any, rank: int, min_energy: float | None, seed: int, report:
               extra: Mapping[str, str] | None) -> dict[str, str]:
     """``extra`` plus the provenance record: a record already in ``extra`` (a merge's) gains a ``lora``
     entry; otherwise a new ``lora_adapter`` record. ``SOURCE_DATE_EPOCH`` fixes its creation time."""
-    from mergekit_dpt.provenance import METADATA_KEY, provenance, read_provenance
-    from mergekit_dpt.taskvector.loading import base_identity
+    from mergekit_dpt.provenance import METADATA_KEY, base_identity, provenance, read_provenance
 
     meta = dict(extra or {})
     fields: dict[str, Any] = {"base": base_identity(base), "rank": rank, "min_energy": min_energy, "seed": seed,
