@@ -4,13 +4,15 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
 from click.testing import CliRunner
 
 from mergekit_dpt.cli import main
 from tests.helpers import perturb, random_model, write
 
 
-def test_quiet_merge_prints_nothing_but_still_writes(tmp_path: Path) -> None:
+def test_quiet_merge_prints_nothing_but_still_writes(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("SOURCE_DATE_EPOCH", "1700000000")  # the provenance date: not a second apart
     base = write(tmp_path / "base.safetensors", random_model(0))
     ft = write(tmp_path / "ft.safetensors", perturb(random_model(0), 1))
     args = ["merge", "-m", "task_arithmetic", "--base", str(base), str(ft)]

@@ -80,7 +80,9 @@ def _cli(*args: object) -> tuple[int, str]:
 
 
 @pytest.mark.parametrize("method", ["ties", "sparse"])
-def test_cli_device_cpu_writes_the_same_bytes_as_no_flag(method: str, tmp_path: Path) -> None:
+def test_cli_device_cpu_writes_the_same_bytes_as_no_flag(method: str, tmp_path: Path,
+                                                        monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("SOURCE_DATE_EPOCH", "1700000000")  # the provenance date: not a second apart
     base, plan, pred = checkpoint_set(tmp_path)
     extra = ["--k", str(PARAMS[method]["k"])]
     outs = [tmp_path / "default.safetensors", tmp_path / "cpu.safetensors"]
