@@ -106,8 +106,8 @@ def save_lora(
     """
     _check_args(rank, min_energy)
     target = Path(os.fspath(path))
-    _check_target(target, [*protect, *getattr(base, "files", [])], overwrite)
-    keys = [k for k in sorted(vector.keys()) if k not in getattr(base, "aliases", {})]
+    _check_target(target, [*protect, *base.files], overwrite)
+    keys = [k for k in sorted(vector.keys()) if k not in base.aliases]
     lora_modules = {k[: -len(".weight")] for k in keys if _lora_candidate(k, vector.shape(k))}
     tensors: dict[str, torch.Tensor] = {}
     routes: list[TensorRoute] = []

@@ -101,7 +101,7 @@ class _StoreBacked:
         return tuple(self._store.shape(key))
 
     def files(self) -> list[Path]:
-        return list(getattr(self._store, "files", []))
+        return list(self._store.files)
 
     def close(self) -> None:
         self._store.close()

@@ -187,9 +187,7 @@ class RenamedStore:
 
     def read_range(self, key: str, start: int, stop: int) -> torch.Tensor:
         store, name = self._source(key)
-        if hasattr(store, "read_range"):
-            return store.read_range(name, start, stop)
-        return store.get_tensor(name).reshape(-1)[start:stop].clone()
+        return store.read_range(name, start, stop)  # every store implements the checkpoint protocol
 
     def metadata(self) -> dict[str, str]:
         return {}
