@@ -3,6 +3,7 @@ written durably (fsync) into the output's temporary folder."""
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 from collections.abc import Iterable, Mapping, Sequence
@@ -52,3 +53,19 @@ def copy_durable(source: Path, target: Path) -> None:
     shutil.copyfile(source, target)
     with open(target, "rb+") as f:
         os.fsync(f.fileno())
+
+
+DTYPE_KEYS = ("torch_dtype", "dtype")  # what transformers versions read a config's dtype from
+
+
+def with_dtype(document: dict[str, object], dtype: str) -> dict[str, object]:
+    """A Hugging Face ``config.json`` document that says ``dtype`` (``torch_dtype`` and/or ``dtype``,
+    whichever it holds; both when it holds neither), so ``from_pretrained`` loads the stored dtype."""
+    keys = [k for k in DTYPE_KEYS if k in document] or list(DTYPE_KEYS)
+    return {**document, **dict.fromkeys(keys, dtype)}
+
+
+def json_bytes(document: object) -> bytes:
+    """A side file's JSON as written: indented, keys sorted, one trailing newline."""
+    return (json.dumps(document, indent=2, sort_keys=True) + "\n").encode("utf-8")
+

@@ -331,20 +331,17 @@ def merge(
 
 def config_with_dtype(copy: list[Path], dtype: str) -> tuple[list[Path], dict[str, bytes]]:
     """The side files to copy, with a Hugging Face ``config.json`` rewritten to say the output dtype
-    (``torch_dtype`` and/or ``dtype``, whichever it holds; both when it holds neither), so that
-    ``from_pretrained`` loads the tensors in the dtype they are stored in."""
+    (:func:`mergekit_dpt.io.sidefiles.with_dtype`)."""
     config = next((p for p in copy if p.name == "config.json"), None)
     if config is None or dtype == "same":
         return copy, {}
     from mergekit_dpt.io.jsonio import load_json
+    from mergekit_dpt.io.sidefiles import json_bytes, with_dtype
 
     document = load_json(config.read_bytes(), f"{config} is not valid JSON")
     if not isinstance(document, dict):
         return copy, {}
-    keys = [k for k in ("torch_dtype", "dtype") if k in document] or ["torch_dtype", "dtype"]
-    document.update({k: dtype for k in keys})
-    data = (json.dumps(document, indent=2, sort_keys=True) + "\n").encode("utf-8")
-    return [p for p in copy if p is not config], {"config.json": data}
+    return [p for p in copy if p is not config], {"config.json": json_bytes(with_dtype(document, dtype))}
 
 
 class MergedDelta:

@@ -351,9 +351,7 @@ def _copied_reasons(
 
 def _check_shapes(inputs: InputSet) -> None:
     for t in inputs.tasks:
-        if t.kind == "reference":
-            continue  # the base itself
-        for key in inputs.keys:
+        for key in inputs.keys:  # the reference point (ZeroDelta) has the base's shapes
             check_shape(key, t.source.shape(key), inputs.shape(key), t.label, inputs.base_label)
 
 

@@ -192,6 +192,7 @@ def side_files_of(config: MergekitConfig, layout: Layout | None, dtype: str) -> 
     """What mergekit writes beside the tensors: the base's (or first model's) files, config.json with the
     output's layer count and dtype, the tokenizer of ``tokenizer_source``, ``chat_template`` set."""
     from mergekit_dpt.io import side_files
+    from mergekit_dpt.io.sidefiles import json_bytes, with_dtype
 
     first = Path(config.base or config.models()[0])
     tok = first if config.tokenizer_source in (None, "base") else Path(str(config.tokenizer_source))
@@ -204,19 +205,13 @@ def side_files_of(config: MergekitConfig, layout: Layout | None, dtype: str) -> 
         if layout is not None:
             layers = 1 + max((p.layer for p in layout.planned if p.layer is not None), default=-1)
             doc.update({k: layers for k in ("num_hidden_layers", "n_layer") if k in doc})
-        if dtype != "same":
-            doc.update({k: dtype for k in [k for k in ("torch_dtype", "dtype") if k in doc] or ["torch_dtype"]})
-        extra["config.json"] = _json_bytes(doc)
+        extra["config.json"] = json_bytes(doc if dtype == "same" else with_dtype(doc, dtype))
     template = tok / "tokenizer_config.json"
     if config.chat_template and template.is_file():
         doc = json.loads(template.read_text(encoding="utf-8"))
         doc["chat_template"] = config.chat_template
-        extra["tokenizer_config.json"] = _json_bytes(doc)
+        extra["tokenizer_config.json"] = json_bytes(doc)
     return [p for p in copy if p.name not in extra], extra
-
-
-def _json_bytes(doc: Any) -> bytes:
-    return (json.dumps(doc, indent=2, sort_keys=True) + "\n").encode("utf-8")
 
 
 def _fmt(value: Any) -> str:
