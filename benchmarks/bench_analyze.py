@@ -1,11 +1,17 @@
 """``dptmerge analyze`` of two large float32 task vectors vs an I/O floor (issue 2, section 7).
 
 Writes two seeded task-vector files (default 1 GiB each, ~100 tensors), then measures side by side,
-interleaved: the I/O floor (read both files once into a buffer and take |x|) and
-``dptmerge analyze A B --k 1,10,25,50 --json``, each in a fresh subprocess (wall time, peak RSS).
+interleaved, each in a fresh subprocess (wall time, peak RSS):
+
+- the floor of issue 13: a torch-free read of both files whole (plain Python, 64 MiB ``readinto``)
+  plus the time of ``python -c "import torch"`` (both measured in the same run);
+- the older floor of issue 2: read both files with torch into a buffer and take |x|;
+- ``dptmerge analyze A B --k 1,10,25,50 --json``.
+
 Files stay in the page cache between runs, so all numbers are warm-cache numbers.
 
     python benchmarks/bench_analyze.py --mib 1024 --repeats 3
+    python benchmarks/bench_analyze.py --mib 64 --repeats 1 --workdir /tmp/bench   # a quick check
 """
 
 from __future__ import annotations
@@ -47,6 +53,15 @@ for path in {paths!r}:
             torch.abs(t, out=out[: t.numel()].view(t.shape))
 """
 
+READ = r"""
+buf = bytearray(64 << 20)
+view = memoryview(buf)
+for path in {paths!r}:
+    with open(path, "rb", buffering=0) as f:
+        while f.readinto(view):
+            pass
+"""
+
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -54,36 +69,39 @@ def main() -> None:
     parser.add_argument("--tensors", type=int, default=100)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--k", default="1,10,25,50")
+    parser.add_argument("--workdir", type=Path, default=WORK, help="where the task-vector files are written")
     args = parser.parse_args()
-    WORK.mkdir(exist_ok=True)
+    args.workdir.mkdir(parents=True, exist_ok=True)
     n = args.mib * 2**20 // 4
-    paths = [WORK / f"tau_{name}_{args.mib}.safetensors" for name in ("plan", "pred")]
+    paths = [args.workdir / f"tau_{name}_{args.mib}.safetensors" for name in ("plan", "pred")]
     for seed, path in enumerate(paths):
         if not path.exists():
             run_measured(python_cmd(MAKE.format(n=n, tensors=args.tensors, seed=seed, path=str(path))))
     print(f"machine: {machine()}")
     print(f"two task vectors of {n:,} float32 coordinates ({args.mib} MiB each), K = {args.k}")
     dptmerge = [sys.executable, "-m", "mergekit_dpt.cli", "analyze", *map(str, paths), "--k", args.k, "--json", "-q"]
-    floors, analyses, rss, floor_rss = [], [], [], []
+    names = ("read", "import_torch", "read_abs", "analyze")
+    runs: dict[str, list] = {name: [] for name in names}
     report = None
     for _ in range(args.repeats):
-        f = run_measured(python_cmd(FLOOR.format(paths=[str(p) for p in paths])))
-        a = run_measured(dptmerge)
-        floors.append(f.wall_s)
-        floor_rss.append(f.peak_rss_mib)
-        analyses.append(a.wall_s)
-        rss.append(a.peak_rss_mib)
-        report = json.loads(a.stdout)
-    floor, wall = statistics.median(floors), statistics.median(analyses)
+        runs["read"].append(run_measured(python_cmd(READ.format(paths=[str(p) for p in paths]))))
+        runs["import_torch"].append(run_measured(python_cmd("import torch")))
+        runs["read_abs"].append(run_measured(python_cmd(FLOOR.format(paths=[str(p) for p in paths]))))
+        runs["analyze"].append(run_measured(dptmerge))
+        report = json.loads(runs["analyze"][-1].stdout)
+    wall = {name: statistics.median(r.wall_s for r in runs[name]) for name in names}
+    rss = {name: max(r.peak_rss_mib for r in runs[name]) for name in names}
+    floor = wall["read"] + wall["import_torch"]
     result = {
-        "mib_per_file": args.mib, "coordinates": n, "floor_s": floor, "analyze_s": wall, "ratio": wall / floor,
-        "analyze_peak_rss_mib": max(rss), "floor_peak_rss_mib": max(floor_rss),
+        "mib_per_file": args.mib, "coordinates": n, "wall_s": wall, "peak_rss_mib": rss,
+        "floor_s": floor, "ratio": wall["analyze"] / floor, "ratio_to_read_abs": wall["analyze"] / wall["read_abs"],
         "overlap": {r["k"]: r["overlap_percent"] for r in report["results"]} if report else None,
     }
-    print(f"I/O floor {floor:.2f} s, analyze {wall:.2f} s -> {wall / floor:.2f}x the floor; "
-          f"peak RSS analyze {max(rss):.0f} MiB (floor {max(floor_rss):.0f} MiB)")
+    print(f"floor {floor:.2f} s (torch-free read {wall['read']:.2f} s + import torch {wall['import_torch']:.2f} s), "
+          f"analyze {wall['analyze']:.2f} s -> {result['ratio']:.2f}x the floor "
+          f"({result['ratio_to_read_abs']:.2f}x the torch read + |x| of issue 2: {wall['read_abs']:.2f} s); "
+          f"peak RSS analyze {rss['analyze']:.0f} MiB")
     print(json.dumps(result))
-
 
 if __name__ == "__main__":
     main()

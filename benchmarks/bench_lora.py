@@ -90,6 +90,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--repeats", type=int, default=1, help="interleaved runs per contestant (the median is reported)")
     ap.add_argument("--workdir", type=Path, default=HERE / "_work")
     ap.add_argument("--json", type=Path, help="write the results as JSON here")
+    ap.add_argument("--only", help="comma-separated contestants to run (e.g. analyze_tau,analyze_lora); "
+                                   "ratios are printed for the pairs that ran")
     return ap.parse_args(argv)
 
 
@@ -134,6 +136,11 @@ def main(argv: list[str] | None = None) -> None:
     root = build(args)
     prepare(root)
     cmds = commands(root, args.rank)
+    if args.only:
+        unknown = sorted(set(args.only.split(",")) - set(cmds))
+        if unknown:
+            raise SystemExit(f"--only: unknown contestants {unknown}; choose from {sorted(cmds)}")
+        cmds = {name: cmd for name, cmd in cmds.items() if name in args.only.split(",")}
     runs: dict[str, list[Any]] = {name: [] for name in cmds}
     for _ in range(args.repeats):
         for name, cmd in cmds.items():
@@ -142,16 +149,15 @@ def main(argv: list[str] | None = None) -> None:
     for name, done in runs.items():
         result[name] = {"wall_s": statistics.median(r.wall_s for r in done),
                         "peak_rss_mib": max(r.peak_rss_mib for r in done)}
-    result["extract_lora"].update(json.loads(runs["extract_lora"][-1].stdout.strip().splitlines()[-1]))
-    exact = EXACT.format(sample=result["extract_lora"].pop("sample"), rank=args.rank, base=str(root / "base"),
-                         ft=str(root / "ft1"))
-    result["extract_lora"]["randomized_vs_exact"] = json.loads(run_measured(python_cmd(exact)).stdout)
-    result["ratios"] = {
-        "analyze_lora / analyze_tau": result["analyze_lora"]["wall_s"] / result["analyze_tau"]["wall_s"],
-        "analyze_lora / analyze_dense": result["analyze_lora"]["wall_s"] / result["analyze_dense"]["wall_s"],
-        "merge_lora / merge_dense": result["merge_lora"]["wall_s"] / result["merge_dense"]["wall_s"],
-        "extract_lora / merge_dense": result["extract_lora"]["wall_s"] / result["merge_dense"]["wall_s"],
-    }
+    if "extract_lora" in result:
+        result["extract_lora"].update(json.loads(runs["extract_lora"][-1].stdout.strip().splitlines()[-1]))
+        exact = EXACT.format(sample=result["extract_lora"].pop("sample"), rank=args.rank, base=str(root / "base"),
+                             ft=str(root / "ft1"))
+        result["extract_lora"]["randomized_vs_exact"] = json.loads(run_measured(python_cmd(exact)).stdout)
+    pairs = [("analyze_lora", "analyze_tau"), ("analyze_lora", "analyze_dense"), ("merge_lora", "merge_dense"),
+             ("extract_lora", "merge_dense")]
+    result["ratios"] = {f"{a} / {b}": result[a]["wall_s"] / result[b]["wall_s"] for a, b in pairs
+                        if a in result and b in result}
     text = json.dumps(result, indent=2, default=str)
     print(text)
     if args.json:

@@ -7,11 +7,13 @@ from collections.abc import Sequence
 
 import torch
 
+from mergekit_dpt.analysis.chunks import ChunkedSource, Piece, piece_map, plan_pieces
 from mergekit_dpt.analysis.fused import fused_counts
 from mergekit_dpt.analysis.overlap import (
     MAX_TASKS,
     SCOPES,
     Progress,
+    _Counts,
     build_results,
     cosine_matrix,
     count_masks,
@@ -30,6 +32,7 @@ from mergekit_dpt.taskvector.options import InputOptions, resolve
 from mergekit_dpt.taskvector.source import VectorSource
 
 DEFAULT_K = (1.0, 10.0, 25.0, 50.0)
+_Thresholds = list[dict[int, list[float | None]]]  # per task: scope -> per K
 
 
 def parse_k_list(values: str | Sequence[float]) -> list[float]:
@@ -105,23 +108,17 @@ def analyze(
     rules, group_source = _rules(groups, loaded)
     group_of, order = assign_groups(loaded.keys, rules)
     scope_of = _scope_ids(loaded.keys, group_of, order, scope)
-    sources = [VectorSource(v.vector, loaded.keys, label=v.label, finite=not opts.allow_nonfinite, device=where)
-               for v in loaded.vectors]
-    sizes = scope_sizes(sources[0], scope_of)
-    fused = None
-    if scope != "tensor" and method in ("auto", "fused"):
-        fused = fused_counts(sources, loaded.keys, group_of, scope_of, sizes, percents, tie_rule, opts.progress,
-                             count_zeros)
-    if fused is None and method == "fused":
-        raise ParameterError("the two-pass analysis cannot run on these inputs (too many ties in a threshold "
-                             "bucket, too many tasks, or the per-tensor scope); use method='auto'")
-    if fused is not None:
-        counts, thresholds = fused
-    else:
-        selections = thresholds_for(sources, percents, scope, scope_of, sizes, tie_rule)
-        counts = count_masks(sources, loaded.keys, group_of, scope_of, percents, selections, tie_rule, opts.progress,
-                             count_zeros)
-        thresholds = selection_thresholds(selections)
+    sources = [VectorSource(v.vector, loaded.keys, label=v.label, finite=not opts.allow_nonfinite, device=where,
+                            base=loaded.base) for v in loaded.vectors]
+    pieces = plan_pieces(loaded.keys, sources[0].numel, whole_tensors=scope == "tensor")
+    chunked = [ChunkedSource(s, pieces) for s in sources]
+    try:
+        counts, thresholds = _count(chunked, pieces, piece_map(pieces, group_of), piece_map(pieces, scope_of),
+                                    scope, method, percents, tie_rule, opts.progress, count_zeros,
+                                    not opts.allow_nonfinite)
+    finally:
+        for source in chunked:
+            source.close()
     tasks = [v.name for v in loaded.vectors]
     cos, norms = cosine_matrix(counts.dots)
     return AnalysisReport(
@@ -138,6 +135,26 @@ def analyze(
         inputs=[v.label for v in loaded.vectors],
         zeros_active=count_zeros,
     )
+
+
+def _count(sources: Sequence[ChunkedSource], pieces: Sequence[Piece], group_of: dict[str, str],
+           scope_of: dict[str, int], scope: str, method: str, percents: Sequence[float], rule: TieRule,
+           progress: Progress | None, count_zeros: bool, finite: bool) -> tuple[_Counts, _Thresholds]:
+    """Counts and thresholds over the pieces: two passes when the threshold buckets are small, else three."""
+    labels = [p.label for p in pieces]
+    sizes = scope_sizes(sources[0], scope_of)
+    fused = None
+    if scope != "tensor" and method in ("auto", "fused"):
+        fused = fused_counts(sources, labels, group_of, scope_of, sizes, percents, rule, progress, count_zeros,
+                             finite=finite)
+    if fused is None and method == "fused":
+        raise ParameterError("the two-pass analysis cannot run on these inputs (too many ties in a threshold "
+                             "bucket, too many tasks, or the per-tensor scope); use method='auto'")
+    if fused is not None:
+        return fused
+    selections = thresholds_for(sources, percents, scope, scope_of, sizes, rule)
+    counts = count_masks(sources, labels, group_of, scope_of, percents, selections, rule, progress, count_zeros)
+    return counts, selection_thresholds(selections)
 
 
 def _rules(groups: Sequence[str] | GroupRules | None, loaded: object) -> tuple[GroupRules | None, str]:

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import itertools
 from collections.abc import Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -34,6 +35,7 @@ from mergekit_dpt.select import (
 )
 
 BUCKET_LIMIT = 1 << 23  # total threshold-bucket population above which the three-pass path is used
+_SIGN_VIEWS = {torch.float32: torch.int32, torch.float64: torch.int64}  # same-width integers: sign bit = sign
 
 
 @dataclass
@@ -50,8 +52,7 @@ class _Plan:
 class _Aside:
     """Coordinates in some task's threshold bucket, kept for exact resolution."""
 
-    tensor: list[int] = field(default_factory=list)
-    position: list[torch.Tensor] = field(default_factory=list)
+    tensor: list[int] = field(default_factory=list)  # the piece of each chunk below (pieces in position order)
     keys: list[list[torch.Tensor]] = field(default_factory=list)  # per tensor chunk: per task
     codes: list[list[torch.Tensor]] = field(default_factory=list)
     negative: list[list[torch.Tensor]] = field(default_factory=list)
@@ -107,8 +108,10 @@ def fused_counts(
     rule: TieRule,
     progress: Progress | None = None,
     zeros_active: bool = False,
+    finite: bool = False,
 ) -> tuple[_Counts, list[dict[int, list[float | None]]]] | None:
-    """Counts and exact thresholds (per task: scope -> per K) in two passes, or None to fall back."""
+    """Counts and exact thresholds (per task: scope -> per K) in two passes, or None to fall back.
+    ``finite``: the values are known to hold no NaN or Inf (checked by the sources)."""
     num_tasks, num_k = len(sources), len(percents)
     code_base = 2 * num_k + 2
     if code_base ** max(num_tasks, 2) * 2 > 1 << 22:
@@ -123,52 +126,94 @@ def fused_counts(
         plans.append(plan)
         kdtypes.append(kdtype)
     kdtype = torch.int64 if torch.int64 in kdtypes else torch.int32
-    counts, aside = _count_pass(sources, names, group_of, scope_of, plans, kdtype, num_k, progress)
+    exact_signs = zeros_active or not finite
+    counts, aside = _count_pass(sources, names, group_of, scope_of, plans, kdtype, num_k, progress, exact_signs)
     thresholds = _resolve(counts, aside, plans, names, scope_of, percents, kdtype, rule)
     return counts, thresholds
 
 
 def _count_pass(sources: Sequence[TensorSource], names: Sequence[str], group_of: Mapping[str, str],
                 scope_of: Mapping[str, int], plans: Sequence[_Plan], kdtype: torch.dtype, num_k: int,
-                progress: Progress | None) -> tuple[_Counts, _Aside]:
-    num_tasks = len(sources)
-    code_base = 2 * num_k + 2
-    pairs = list(itertools.combinations(range(num_tasks), 2))
-    counts = _Counts({}, [np.zeros((len(pairs), code_base * code_base * 2), np.int64)], {},
-                     np.zeros((num_tasks, num_tasks)))
-    aside, work, tally = _Aside(), _Work(), Tally()
-    shift = key_bits(kdtype) - RADIX_BITS
-    luts: dict[tuple[int, int], torch.Tensor] = {}  # the plans' tables on the values' device
-    for index, name in enumerate(names):
-        values = [src.values(name).reshape(-1) for src in sources]
-        n, scope, group = values[0].numel(), scope_of[name], group_of[name]
-        work.device = values[0].device
-        keys = [magnitude_keys(v, kdtype, out=work.get(f"keys{t}", n, kdtype)) for t, v in enumerate(values)]
-        codes = []
-        for t in range(num_tasks):
-            top = torch.bitwise_right_shift(keys[t], shift, out=work.get("top", n, kdtype))
-            if (t, scope) not in luts:
-                luts[(t, scope)] = plans[t].luts[scope].to(work.device)
-            codes.append(torch.index_select(luts[(t, scope)], 0, top, out=work.get(f"code{t}", n, torch.uint8)))
-        negative = [torch.lt(v, 0, out=work.get(f"neg{t}", n, torch.bool)) for t, v in enumerate(values)]
-        counts.sizes[group] = counts.sizes.get(group, 0) + n
-        joint = counts.joint.setdefault(group, [np.zeros(code_base**num_tasks, np.int64)])
-        for p, (a, b) in enumerate(pairs):
-            same = torch.eq(negative[a], negative[b], out=work.get("same", n, torch.bool))
-            hist = _code_pair_hist(codes[a], codes[b], same, code_base, work)
-            tally.add(counts.pairs[0], p, hist)
-            if num_tasks == 2:
-                tally.add(joint[0], (), hist.reshape(code_base * code_base, 2).sum(1))
-        if num_tasks > 2:
-            tally.add(joint[0], (), _code_joint_hist(codes, code_base))
-        _set_aside(aside, index, name, group, codes, keys, negative, work)
-        for a in range(num_tasks):
-            for b in range(a, num_tasks):
-                tally.add(counts.dots, (a, b), torch.dot(values[a], values[b]))
-        if progress is not None:
-            progress("count", index + 1, len(names))
-    tally.flush()
-    return counts, aside
+                progress: Progress | None, exact_signs: bool) -> tuple[_Counts, _Aside]:
+    counter = _Counter(len(sources), plans, kdtype, num_k, exact_signs)
+    with ThreadPoolExecutor(1, "analysis-dots") as pool:
+        for index, name in enumerate(names):
+            values = [src.values(name).reshape(-1) for src in sources]
+            counter.piece(index, scope_of[name], group_of[name], values, pool)
+            if progress is not None:
+                progress("count", index + 1, len(names))
+    counter.tally.flush()
+    return counter.counts, counter.aside
+
+
+class _Counter:
+    """The counting pass, piece by piece (scratch buffers reused across pieces)."""
+
+    def __init__(self, num_tasks: int, plans: Sequence[_Plan], kdtype: torch.dtype, num_k: int,
+                 exact_signs: bool) -> None:
+        self.exact_signs = exact_signs
+        self.code_base = 2 * num_k + 2
+        self.pairs = list(itertools.combinations(range(num_tasks), 2))
+        self.counts = _Counts({}, [np.zeros((len(self.pairs), self.code_base**2 * 2), np.int64)], {},
+                              np.zeros((num_tasks, num_tasks)))
+        self.aside, self.work, self.tally = _Aside(), _Work(), Tally()
+        self.plans, self.kdtype = plans, kdtype
+        self.shift = key_bits(kdtype) - RADIX_BITS
+        self.luts: dict[tuple[int, int], torch.Tensor] = {}  # the plans' tables on the values' device
+
+    def piece(self, index: int, scope: int, group: str, values: Sequence[torch.Tensor],
+              pool: ThreadPoolExecutor) -> None:
+        """Count one piece; on the CPU its dot products are taken on ``pool``'s thread meanwhile."""
+        n, num_tasks = values[0].numel(), len(values)
+        self.work.device = values[0].device
+        self.counts.sizes[group] = self.counts.sizes.get(group, 0) + n
+        joint = self.counts.joint.setdefault(group, [np.zeros(self.code_base**num_tasks, np.int64)])
+        pairs = [(a, b) for a in range(num_tasks) for b in range(a, num_tasks)]
+        on_cpu = values[0].device.type == "cpu"
+        dots = pool.submit(_dots, values, pairs) if on_cpu else None
+        self._count(index, scope, group, joint[0], values)
+        for pair, dot in zip(pairs, dots.result() if dots is not None else _dots(values, pairs)):
+            self.tally.add(self.counts.dots, pair, dot)
+
+    def _signs(self, t: int, values: torch.Tensor) -> torch.Tensor:
+        """What task ``t``'s signs are compared through: ``values < 0`` (bool), or with ``exact_signs``
+        off the sign bits themselves (the values as integers, no work). The two differ only on -0.0 and
+        NaN, which are never active when zeros are inactive and values finite: the counts that use
+        signs (sign agreement of coordinates active in both tasks) are the same."""
+        if self.exact_signs or values.dtype not in _SIGN_VIEWS:
+            return torch.lt(values, 0, out=self.work.get(f"neg{t}", values.numel(), torch.bool))
+        return values.view(_SIGN_VIEWS[values.dtype])
+
+    def _same(self, a: torch.Tensor, b: torch.Tensor, n: int) -> torch.Tensor:
+        same = self.work.get("same", n, torch.bool)
+        if a.dtype == torch.bool:
+            return torch.eq(a, b, out=same)
+        return torch.ge(torch.bitwise_xor(a, b, out=self.work.get("xor", n, a.dtype)), 0, out=same)
+
+    def _codes(self, t: int, scope: int, keys: torch.Tensor) -> torch.Tensor:
+        work, n = self.work, keys.numel()
+        top = torch.bitwise_right_shift(keys, self.shift, out=work.get("top", n, self.kdtype))
+        if (t, scope) not in self.luts:
+            self.luts[(t, scope)] = self.plans[t].luts[scope].to(work.device)
+        return torch.index_select(self.luts[(t, scope)], 0, top, out=work.get(f"code{t}", n, torch.uint8))
+
+    def _count(self, index: int, scope: int, group: str, joint: np.ndarray, values: Sequence[torch.Tensor]) -> None:
+        work, n, base = self.work, values[0].numel(), self.code_base
+        keys = [magnitude_keys(v, self.kdtype, out=work.get(f"keys{t}", n, self.kdtype)) for t, v in enumerate(values)]
+        codes = [self._codes(t, scope, k) for t, k in enumerate(keys)]
+        signs = [self._signs(t, v) for t, v in enumerate(values)]
+        for p, (a, b) in enumerate(self.pairs):
+            hist = _code_pair_hist(codes[a], codes[b], self._same(signs[a], signs[b], n), base, work)
+            self.tally.add(self.counts.pairs[0], p, hist)
+            if len(values) == 2:
+                self.tally.add(joint, (), hist.reshape(base * base, 2).sum(1))
+        if len(values) > 2:
+            self.tally.add(joint, (), _code_joint_hist(codes, base))
+        _set_aside(self.aside, index, group, codes, keys, signs, work)
+
+
+def _dots(values: Sequence[torch.Tensor], pairs: Sequence[tuple[int, int]]) -> list[torch.Tensor]:
+    return [torch.dot(values[a], values[b]) for a, b in pairs]
 
 
 def _code_pair_hist(a: torch.Tensor, b: torch.Tensor, same: torch.Tensor, base: int, work: _Work) -> torch.Tensor:
@@ -189,8 +234,8 @@ def _code_joint_hist(codes: Sequence[torch.Tensor], base: int) -> torch.Tensor:
     return torch.bincount(index, minlength=base ** len(codes))
 
 
-def _set_aside(aside: _Aside, index: int, name: str, group: str, codes: Sequence[torch.Tensor],
-               keys: Sequence[torch.Tensor], negative: Sequence[torch.Tensor], work: _Work) -> None:
+def _set_aside(aside: _Aside, index: int, group: str, codes: Sequence[torch.Tensor],
+               keys: Sequence[torch.Tensor], signs: Sequence[torch.Tensor], work: _Work) -> None:
     flag = work.get("flag", codes[0].numel(), torch.uint8)
     torch.bitwise_and(codes[0], 1, out=flag)
     for code in codes[1:]:
@@ -200,10 +245,9 @@ def _set_aside(aside: _Aside, index: int, name: str, group: str, codes: Sequence
     if where.numel() == 0:
         return
     aside.tensor.append(index)  # the few set-aside coordinates are resolved on the CPU (no copy there)
-    aside.position.append(where.cpu())
     aside.keys.append([k[where].cpu() for k in keys])
     aside.codes.append([c[where].cpu() for c in codes])
-    aside.negative.append([g[where].cpu() for g in negative])
+    aside.negative.append([(g[where] if g.dtype == torch.bool else g[where] < 0).cpu() for g in signs])
     aside.group.append(group)
 
 
@@ -215,7 +259,7 @@ def _resolve(counts: _Counts, aside: _Aside, plans: Sequence[_Plan], names: Sequ
     shift = key_bits(kdtype) - RADIX_BITS
     scopes = [scope_of[names[i]] for i in aside.tensor]
     # start from the certain part of each code (K masks decided by the lookup table, keep-all K included)
-    levels = [[(aside.codes[c][t] >> 1).to(torch.int64) for c in range(len(aside.position))]
+    levels = [[(aside.codes[c][t] >> 1).to(torch.int64) for c in range(len(aside.tensor))]
               for t in range(num_tasks)]
     thresholds: list[dict[int, list[float | None]]] = []
     for t, plan in enumerate(plans):

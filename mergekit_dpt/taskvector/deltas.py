@@ -178,7 +178,7 @@ class FinetunedDelta(_StoreBacked):
 
     def read_range(self, key: str, start: int, stop: int, base: TensorStore) -> torch.Tensor:
         values = self._store.read_range(key, start, stop)
-        below = base.read_range(key, start, stop)  # type: ignore[attr-defined]
+        below = (self._base if base is None else base).read_range(key, start, stop)  # type: ignore[attr-defined]
         wide = compute_dtype(values.dtype, below.dtype)
         return values.to(wide) - below.to(wide)
 

@@ -18,6 +18,7 @@ from mergekit_dpt.adapters import is_adapter, open_adapter
 from mergekit_dpt.checks import check_keys, check_shape, filter_keys
 from mergekit_dpt.errors import BaseMismatchError, CheckpointError, KeyMismatchError, ParameterError, format_names
 from mergekit_dpt.provenance import base_identity, read_provenance
+from mergekit_dpt.taskvector.adapted import AdaptedModel, adapted_delta, open_adapted
 from mergekit_dpt.taskvector.deltas import DeltaSource, FinetunedDelta, StoredDelta
 from mergekit_dpt.taskvector.stores import TensorStore, store_label
 from mergekit_dpt.taskvector.vector import TaskVector, VectorDelta
@@ -121,6 +122,8 @@ def _load_one(name: str, item: Any, label: str, base: Any, task_vectors: bool) -
     """One input as a delta source: a TaskVector, a task-vector file, or a fine-tune of ``base``."""
     if isinstance(item, TaskVector):
         return LoadedVector(name, VectorDelta(item, label), item, {})
+    if isinstance(item, AdaptedModel):
+        return _load_adapted(name, item, label, base)
     if isinstance(item, (str, os.PathLike)) and is_adapter(item):
         return _load_adapter(name, item, label, base)
     reader = _open(item, label)
@@ -177,11 +180,29 @@ def _load_adapter(name: str, path: PathLike, label: str, base: Any) -> LoadedVec
     return LoadedVector(name, source, TaskVector.from_source(source), store.metadata())
 
 
+def _load_adapted(name: str, model: AdaptedModel, label: str, base: Any) -> LoadedVector:
+    """A full model written BASE+ADAPTER: its delta against the merge base (see taskvector.adapted)."""
+    if base is None:
+        raise CheckpointError(f"{label} is a model given as BASE+ADAPTER: its task vector needs the merge base; "
+                              "pass --base BASE (the model to measure it from)")
+    source = adapted_delta(base, model, label)
+    try:  # on another base: keys and shapes checked as for a fine-tune (allow_missing applies)
+        if isinstance(source, FinetunedDelta):
+            vector = _diff_vector(base, source.store, source)
+        else:
+            vector = TaskVector.from_source(source)
+        meta = source.store.metadata()
+    except BaseException:
+        source.close()
+        raise
+    return LoadedVector(name, source, vector, meta)
+
+
 def _warn_duplicates(loaded: Sequence[LoadedVector]) -> None:
     """An input given twice (whatever the spelling of its path) counts twice: say so."""
     seen: dict[str, str] = {}
     for v in loaded:
-        files = list(v.reader.files) if v.reader is not None else []
+        files = v.source.files()
         try:
             ident = ",".join(sorted(f"{os.stat(f).st_dev}:{os.stat(f).st_ino}" for f in files)) if files else None
         except OSError:
@@ -206,6 +227,8 @@ def _label(item: object, index: int) -> str:
         return f"<task vector {index}>"
     if isinstance(item, Mapping):
         return f"<state dict {index}>"
+    if isinstance(item, AdaptedModel):
+        return item.label
     return str(item)
 
 
@@ -216,6 +239,8 @@ def _open(item: Any, label: str) -> Any:
 
     if isinstance(item, (str, os.PathLike)):
         return open_checkpoint(item)
+    if isinstance(item, AdaptedModel):
+        return open_adapted(item)
     if isinstance(item, Mapping):
         return DictStore(item, label)
     return item

@@ -166,6 +166,14 @@ class TaskVector:
             return self._terms[0][1].read_into(key, buffers)
         return self[key]
 
+    def read_range(self, key: str, start: int, stop: int, base: TensorStore | None = None) -> torch.Tensor | None:
+        """Flat entries ``[start, stop)`` of tau[key] read without the rest, or None when this vector
+        cannot be read in pieces (a combination of several terms, or an in-memory vector).
+        ``base``: the base checkpoint a fine-tune's difference is taken against."""
+        if len(self._terms) != 1 or self._terms[0][0] != 1.0:
+            return None
+        return self._terms[0][1].read_range(key, start, stop, base)  # type: ignore[arg-type]
+
     def to_dict(self) -> dict[str, torch.Tensor]:
         return {k: self[k] for k in self._keys}
 
