@@ -117,7 +117,7 @@ def run_fixture(name: str, work: Path, mergekit: str) -> dict[str, Any]:
     shutil.copy(config, work / name)
     stem = name.removesuffix(".yml")
     theirs = measured([mergekit, name, f"mk-{stem}", "--no-copy-tokenizer", "--no-write-model-card",
-                       "--allow-crimes"], work)
+                       "--allow-crimes", "--lora-merge-cache", f"mk-lora-cache-{stem}"], work)
     ours = measured([sys.executable, "-c", OURS, name, f"dpt-{stem}"], work)
     method = yaml.safe_load(config.read_text())["merge_method"]
     row = {"fixture": name, "method": method, "mergekit": theirs, "dptmerge": ours}
@@ -144,7 +144,7 @@ def _models_of(names: list[str]) -> tuple[str, ...]:
         found += [doc["base_model"]] if doc.get("base_model") else []
         found += [m["model"] for m in doc.get("models", [])]
         found += [src["model"] for s in doc.get("slices", []) for src in s["sources"]]
-    return tuple(dict.fromkeys(found))
+    return tuple(dict.fromkeys(part for ref in found for part in ref.split("+")))  # MODEL+LORA: both
 
 
 def table(rows: list[dict[str, Any]]) -> str:

@@ -7,7 +7,6 @@ import os
 import sys
 import time
 from collections.abc import Mapping
-from importlib import metadata
 from typing import Any
 
 METADATA_KEY = "mergekit_dpt"  # safetensors metadata key holding the JSON provenance record
@@ -15,6 +14,8 @@ METADATA_KEY = "mergekit_dpt"  # safetensors metadata key holding the JSON prove
 
 def tool_version() -> str:
     """The installed version of the ``mergekit-dpt`` distribution."""
+    from importlib import metadata  # about 0.1 s to import: only when an output is written
+
     try:
         return metadata.version("mergekit-dpt")
     except metadata.PackageNotFoundError:  # running from a source tree that is not installed

@@ -208,7 +208,11 @@ class MergeResult(Mapping[str, torch.Tensor]):
         return {name: value.clone() for name, value, _ in merger.tensors(progress)}
 
     def metadata(self) -> dict[str, str]:
-        return provenance("merge", **merge_record(self.plan))
+        return provenance("merge", **self.record())
+
+    def record(self) -> dict[str, Any]:
+        """The provenance fields written into the output (a recipe's result adds the recipe itself)."""
+        return merge_record(self.plan)
 
     def save(self, path: PathLike, *, max_shard_size: int | str | None = None,
              progress: Progress | None = None, overwrite: bool = False) -> MergeSummary:
@@ -222,7 +226,7 @@ class MergeResult(Mapping[str, torch.Tensor]):
         folder = not target.name.endswith(".safetensors")
         copy, written = self._side_files(folder)
         shard = max_shard_size if max_shard_size is not None else ("5GB" if folder else None)
-        record = merge_record(self.plan)
+        record = self.record()
         writer = CheckpointWriter(target, self.plan.output_specs(), provenance("merge", **record),
                                   max_shard_size=shard, protect=self.inputs.files(), copy_files=copy,
                                   overwrite=overwrite, extra_files=written)

@@ -79,3 +79,43 @@ def test_a_huge_recipe_is_refused_without_reading_it(tmp_path: Path) -> None:
     with open(recipe, "wb") as f:
         f.truncate(50_000_000)  # sparse: costs no disk
     assert_user_error(run_recipe(recipe, tmp_path / "o.safetensors"), "big.toml", "bytes")
+
+
+def _two_models(tmp_path: Path) -> None:
+    import torch
+
+    from mergekit_dpt.io import save_file
+
+    for name in ("a", "b"):
+        (tmp_path / name).mkdir()
+        tensors = {"model.embed_tokens.weight": torch.ones(4, 2), "model.layers.0.mlp.up_proj.weight": torch.ones(2, 2)}
+        save_file(tensors, tmp_path / name / "model.safetensors")
+
+
+@pytest.mark.parametrize(("text", "named"), [
+    # the part after '+' is not a PEFT adapter: named, nothing written
+    ("merge_method: slerp\nbase_model: a\nmodels:\n  - model: a\n  - model: b+a\nparameters: {t: 0.5}\n", "'b+a'"),
+    ("merge_method: slerp\nbase_model: a\nmodels:\n  - model: a\n  - model: b+missing\nparameters: {t: 0.5}\n",
+     "missing"),
+    ("merge_method: slerp\nbase_model: a\nmodels:\n  - model: a\n  - model: b+c+d\nparameters: {t: 0.5}\n", "b+c+d"),
+    # tokenizer_source needs tokenizer.json files to map rows by token
+    ("merge_method: slerp\nbase_model: a\nmodels:\n  - model: a\n  - model: b\nparameters: {t: 0.5}\n"
+     "tokenizer_source: b\n", "tokenizer.json"),
+])
+def test_bad_adapters_and_tokenizers_are_one_clear_error(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                         text: str, named: str) -> None:
+    _two_models(tmp_path)
+    monkeypatch.chdir(tmp_path)
+    recipe = write(tmp_path, "r.yml", text)
+    before = sha256_of([tmp_path / "a", tmp_path / "b"])
+    assert_user_error(run_recipe(recipe, tmp_path / "out"), named)
+    assert sha256_of([tmp_path / "a", tmp_path / "b"]) == before and not (tmp_path / "out").exists()
+    assert temp_leftovers(tmp_path) == []
+
+
+def test_a_toml_adapter_that_is_not_one_is_an_error(tmp_path: Path) -> None:
+    _two_models(tmp_path)
+    recipe = write(tmp_path, "r.toml", 'method = "linear"\n[[inputs]]\npath = "a"\n[[inputs]]\npath = "b"\n'
+                                       'adapter = "a"\n')
+    assert_user_error(run_recipe(recipe, tmp_path / "out"))
+    assert not (tmp_path / "out").exists()

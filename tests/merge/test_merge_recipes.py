@@ -85,7 +85,6 @@ def test_mergekit_dare_and_linear_translations() -> None:
     ("merge_method: ties\nbase_model: b\nmodels:\n  - model: a\n    parameters:\n      weight:\n"
      "        - pattern: mlp\n          value: 1\n", "pattern"),
     ("merge_method: ties\nbase_model: b\nmodules: {}\nmodels:\n  - model: a\n", "modules"),
-    ("merge_method: ties\nbase_model: b\nmodels:\n  - model: a+lora\n", "LoRA"),
     ("merge_method: slerp\nbase_model: b\nparameters: {t: 0.5}\nchat_template: chatml\nmodels:\n  - model: a\n",
      "chat_template"),
     ("merge_method: ties\nbase_model: b\ntokenizer_source: union\nmodels:\n  - model: a\n", "tokenizer_source"),

@@ -34,21 +34,30 @@ class SlerpParams:
     t: float = param(0.5, "interpolation factor: 0 gives the base model, 1 the other one (mergekit requires it)")
 
 
-CHUNK = 1 << 20  # entries per float64 partial sum
+CHUNK = 1 << 16  # entries per float64 partial sum (two 512 KiB buffers: cache-resident, reused)
 
 
-def _dot64(a: torch.Tensor, b: torch.Tensor) -> float:
-    """<a, b> accumulated in float64 chunk by chunk (a float32 dot over millions of entries loses digits)."""
+def _gram64(a: torch.Tensor, b: torch.Tensor) -> tuple[float, float, float]:
+    """(<a, a>, <b, b>, <a, b>) accumulated in float64, chunk by chunk: each chunk of a and b is widened
+    once into reused buffers (a float32 dot over millions of entries loses digits; fresh float64 copies
+    of whole tensors page-fault and dominate the merge)."""
     a, b = a.reshape(-1), b.reshape(-1)
-    return sum(float(torch.dot(a[i:i + CHUNK].double(), b[i:i + CHUNK].double()))
-               for i in range(0, a.numel(), CHUNK))
+    size = min(CHUNK, a.numel())
+    wa, wb = torch.empty(size, dtype=torch.float64), torch.empty(size, dtype=torch.float64)
+    aa = bb = ab = 0.0
+    for i in range(0, a.numel(), CHUNK):
+        n = min(CHUNK, a.numel() - i)
+        x, y = wa[:n].copy_(a[i:i + n]), wb[:n].copy_(b[i:i + n])
+        aa += float(torch.dot(x, x))
+        bb += float(torch.dot(y, y))
+        ab += float(torch.dot(x, y))
+    return aa, bb, ab
 
 
 def slerp_coefficients(t: float, v0: torch.Tensor, v1: torch.Tensor) -> tuple[float, float]:
     """(s0, s1) with slerp(t, v0, v1) = s0 v0 + s1 v1 (the colinear fallback gives 1 - t, t)."""
-    n0 = math.sqrt(_dot64(v0, v0))
-    n1 = math.sqrt(_dot64(v1, v1))
-    dot = _dot64(v0, v1)
+    aa, bb, dot = _gram64(v0, v1)
+    n0, n1 = math.sqrt(aa), math.sqrt(bb)
     dot /= (n0 if n0 > EPS else 1.0) * (n1 if n1 > EPS else 1.0)
     if abs(dot) > DOT_THRESHOLD:
         return 1.0 - t, t

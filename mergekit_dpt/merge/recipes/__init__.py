@@ -16,12 +16,15 @@ TOML (paths relative to the recipe's folder)::
     name = "plan"                         # optional
     weight = 1.0                          # optional
     mask = "plan_mask.safetensors"        # optional DPT mask
+    adapter = "lora/"                     # optional: a PEFT LoRA adapter merged into path (mergekit's
+                                          # PATH+LORA); base_adapter = "..." does the same for the base
 
 mergekit YAML (paths relative to the current folder, as mergekit resolves them): ``linear``,
 ``task_arithmetic``, ``ties``, ``dare_ties``, ``dare_linear``, ``slerp``, ``nuslerp``, ``multislerp``,
 ``model_stock`` and ``passthrough``, with
 ``models:`` or ``slices:`` (``layer_range``), gradients (lists spread over the layers) and filters
 (``{filter, value}`` lists) evaluated per tensor as mergekit does, ``dtype``/``out_dtype``,
+``model: PATH+LORA`` (a PEFT LoRA adapter merged into PATH, :mod:`.models`),
 ``tokenizer_source`` (``base`` or a model), ``chat_template`` (the template text). TIES and DARE run
 with mergekit's per-tensor rules (exact-count trim keeping at least one entry, sign by the weighted
 sum with 0 -> +, division by the summed weights of the agreeing models). Keys we do not support are
@@ -33,6 +36,8 @@ errors, never silently ignored; ``int8_mask`` only changes mergekit's memory use
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
 import os
 from pathlib import Path
 
@@ -66,10 +71,12 @@ def load_recipe(path: str | os.PathLike[str]) -> Recipe:
                              "save it as UTF-8") from exc
     suffix = recipe_path.suffix.lower()
     if suffix == ".toml":
-        return parse_toml(text, recipe_path.parent, str(recipe_path))
-    if suffix in (".yml", ".yaml"):
-        return parse_mergekit_yaml(text, str(recipe_path))
-    raise ParameterError(f"{recipe_path}: a recipe ends in .toml (our format) or .yml/.yaml (mergekit style)")
+        recipe = parse_toml(text, recipe_path.parent, str(recipe_path))
+    elif suffix in (".yml", ".yaml"):
+        recipe = parse_mergekit_yaml(text, str(recipe_path))
+    else:
+        raise ParameterError(f"{recipe_path}: a recipe ends in .toml (our format) or .yml/.yaml (mergekit style)")
+    return dataclasses.replace(recipe, text_sha256=hashlib.sha256(text.encode("utf-8")).hexdigest())
 
 
 __all__ = [

@@ -23,6 +23,9 @@ class Recipe:
     options: dict[str, Any] = field(default_factory=dict)
     source: str = "toml"  # "toml" | "mergekit"
     config: Any = None  # a mergekit config (recipes.mergekit_config.MergekitConfig); run it with write_recipe
+    adapters: dict[str, str] = field(default_factory=dict)  # TOML: "base" or input index -> LoRA merged into it
+    text_sha256: str | None = None  # sha256 of the recipe file's text (provenance)
+    document: Any = None  # the recipe as written (the parsed TOML/YAML document), for provenance
 
 
 def unknown_keys(keys: Mapping[str, Any], allowed: tuple[str, ...], where: str) -> None:

@@ -8,6 +8,7 @@ filters, :mod:`.layout` for slices, and :mod:`.run` for running a config through
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from decimal import Decimal
@@ -15,6 +16,7 @@ from typing import Any
 
 from mergekit_dpt.errors import ParameterError
 from mergekit_dpt.merge.recipes.common import Recipe, load_yaml, unknown_keys
+from mergekit_dpt.merge.recipes.models import split_reference
 from mergekit_dpt.merge.recipes.settings import check_setting, evaluate, varies
 
 MERGEKIT_KEYS = ("merge_method", "base_model", "models", "slices", "parameters", "dtype", "out_dtype",
@@ -106,8 +108,16 @@ class MergekitConfig:
             seen += [src.model for src in s.sources]
         return list(dict.fromkeys(seen))
 
+    def adapters(self) -> list[str]:
+        """The ``MODEL+LORA`` references (a LoRA adapter merged into a model), in order."""
+        return [m for m in self.models() if "+" in m]
+
     def uniform(self) -> bool:
-        """True when no parameter varies by tensor (no gradient, no filter) and there are no slices."""
+        """True when no parameter varies by tensor (no gradient, no filter), there are no slices and no
+        ``MODEL+LORA`` reference and no ``tokenizer_source`` (vocabulary rows re-indexed by token): such a
+        config runs as a plain merge of the paths it names."""
+        if self.adapters() or self.tokenizer_source is not None:
+            return False
         every = [self.params] + [s.params for s in self.slices] + [src.params for s in self.slices for src in s.sources]
         return self.shorthand and not any(varies(v) for p in every for v in p.values())
 
@@ -134,7 +144,7 @@ def parse_mergekit_yaml(text: str, label: str = "<recipe>") -> Recipe:
         raise ParameterError(f"{label}: merge_method {method!r} is not supported in mergekit compatibility mode "
                              f"(supported: {', '.join(RULES)}); write a TOML recipe for our methods")
     config = _config(doc, method, label)
-    return _recipe(config)
+    return dataclasses.replace(_recipe(config), document=doc)
 
 
 def _config(doc: Mapping[str, Any], method: str, label: str) -> MergekitConfig:
@@ -166,9 +176,7 @@ def _path(value: Any, where: str) -> str | None:
         return None
     if not isinstance(value, str):
         raise ParameterError(f"{where} must be a path")
-    if "+" in value:
-        raise ParameterError(f"{where}: '{value}' names a LoRA adapter (MODEL+LORA); LoRA inputs are not "
-                             f"supported in mergekit configs yet")
+    split_reference(value, where)  # MODEL or MODEL+LORA (the adapter merged into MODEL, as mergekit does)
     return value
 
 

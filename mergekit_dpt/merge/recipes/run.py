@@ -8,7 +8,6 @@ resolver (``tensor_params``) that evaluates gradients and filters for each tenso
 
 from __future__ import annotations
 
-import json
 import os
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -20,9 +19,8 @@ from mergekit_dpt.merge.api import MergeResult
 from mergekit_dpt.merge.recipes.common import Recipe
 from mergekit_dpt.merge.recipes.layout import Planned, RenamedStore, normalized_slices, num_layers, plan_tensors
 from mergekit_dpt.merge.recipes.mergekit_config import MergekitConfig, Slice, translate
-
-TOKENIZER_FILES = ("tokenizer.json", "tokenizer_config.json", "tokenizer.model", "special_tokens_map.json",
-                   "vocab.json", "merges.txt", "added_tokens.json")
+from mergekit_dpt.merge.recipes.models import model_path, open_model
+from mergekit_dpt.merge.recipes.result import RecipeResult
 
 
 @dataclass
@@ -34,6 +32,7 @@ class Layout:
     slices: list[Slice]
     planned: list[Planned]
     tasks: list[str]  # the models that are inputs (besides the base), in order
+    vocabulary: Any = None  # tokenizer_source: a recipes.vocab.Vocabulary (rows re-indexed by token)
 
     def close(self) -> None:
         for store in self.stores.values():
@@ -55,22 +54,37 @@ class Layout:
 
 def open_layout(config: MergekitConfig) -> Layout:
     """Open every model the config names and plan its output tensors (ParameterError on a mismatch)."""
-    from mergekit_dpt.io import open_checkpoint
-
     stores: dict[str, Any] = {}
     try:
         for model in config.models():
-            stores[model] = open_checkpoint(model)
-        counts = {m: num_layers(s, m) for m, s in stores.items()}
+            stores[model] = _open(model, config.label)
+        counts = {m: num_layers(s, model_path(m)) for m, s in stores.items()}
         slices = normalized_slices(config, counts)
         names = {m: s.keys() for m, s in stores.items()}
         planned = plan_tensors(slices, names, config.label)
         tasks = _tasks(config, slices)
+        vocabulary = None
+        if config.tokenizer_source is not None:
+            from mergekit_dpt.merge.recipes.vocab import build_vocabulary
+
+            vocabulary = build_vocabulary(config, config.label)
     except BaseException:
         for store in stores.values():
             store.close()
         raise
-    return Layout(config, stores, slices, planned, tasks)
+    return Layout(config, stores, slices, planned, tasks, vocabulary)
+
+
+def _open(model: str, label: str) -> Any:
+    """One model of a config; a MODEL+LORA whose parts do not open is an error naming the reference."""
+    from mergekit_dpt.errors import CheckpointError
+
+    try:
+        return open_model(model)
+    except CheckpointError as exc:
+        if "+" not in model:
+            raise
+        raise CheckpointError(f"{label}: model {model!r} (MODEL+LORA_ADAPTER): {exc}") from exc
 
 
 def _tasks(config: MergekitConfig, slices: list[Slice]) -> list[str]:
@@ -117,17 +131,28 @@ def resolver(layout: Layout, spec: Any) -> Callable[[str], tuple[Any, tuple[floa
 
 
 def _views(layout: Layout) -> tuple[RenamedStore, list[RenamedStore]]:
-    stores = layout.stores
+    source = _sources(layout)
     if layout.config.method == "passthrough":
-        composed = RenamedStore({p.name: (stores[p.sources[0][0]], p.sources[0][1]) for p in layout.planned},
-                                "<passthrough>")
+        composed = RenamedStore({p.name: source(p.sources[0][0], p) for p in layout.planned}, "<passthrough>")
         return composed, [composed]
-    views = {m: RenamedStore({p.name: (stores[m], dict(p.sources)[m]) for p in layout.planned}, m)
-             for m in layout.stores}
+    views = {m: RenamedStore({p.name: source(m, p) for p in layout.planned}, m) for m in layout.stores}
     if not layout.config.base_is_task:  # the first model is the reference point and an input
         first = layout.tasks[0]
         return views[first], [views[m] for m in layout.tasks]
     return views[layout.config.base or ""], [views[m] for m in layout.tasks]
+
+
+def _sources(layout: Layout) -> Callable[[str, Planned], tuple[Any, str]]:
+    """(store, name) serving output tensor ``p`` of model ``m``: the checkpoint itself, or, for the
+    vocabulary tensors under ``tokenizer_source``, the rows re-indexed to the output tokenizer."""
+    stores, vocab = layout.stores, layout.vocabulary
+    if vocab is None:
+        return lambda m, p: (stores[m], dict(p.sources)[m])
+    from mergekit_dpt.merge.recipes.vocab import PermutedTensors, is_vocab_tensor
+
+    planned = layout.by_name()
+    permuted = {m: PermutedTensors(m, vocab, planned, stores) for m in stores}
+    return lambda m, p: (permuted[m], p.name) if is_vocab_tensor(p.name) else (stores[m], dict(p.sources)[m])
 
 
 def merge_recipe(recipe: Recipe, *, dtype: str | None = None, seed: int = 0, **options: Any) -> MergeResult:
@@ -139,9 +164,15 @@ def merge_recipe(recipe: Recipe, *, dtype: str | None = None, seed: int = 0, **o
     out_dtype = dtype or recipe.options.get("dtype", "same")
     config: MergekitConfig | None = recipe.config
     if config is None or config.uniform():
-        plan = build_plan(recipe.method, recipe.base, recipe.inputs, weights=recipe.weights, dtype=out_dtype,
-                          seed=seed, params=recipe.params, **options)
-        return plan_result(plan, config, None)
+        base, inputs, opened = _adapted(recipe)
+        try:
+            plan = build_plan(recipe.method, base, inputs, weights=recipe.weights, dtype=out_dtype,
+                              seed=seed, params=recipe.params, **options)
+        except BaseException:
+            for store in opened:
+                store.close()
+            raise
+        return RecipeResult(plan, recipe, None)
     layout = open_layout(config)
     try:
         spec = get_method(recipe.method)
@@ -153,32 +184,29 @@ def merge_recipe(recipe: Recipe, *, dtype: str | None = None, seed: int = 0, **o
     except BaseException:
         layout.close()
         raise
-    return RecipeResult(plan, config, layout)
+    return RecipeResult(plan, recipe, layout, resolve)
 
 
-def plan_result(plan: Any, config: MergekitConfig | None, layout: Layout | None) -> MergeResult:
-    return MergeResult(plan) if config is None else RecipeResult(plan, config, layout)
-
-
-class RecipeResult(MergeResult):
-    """A mergekit config's result: closes the checkpoints behind its views, writes mergekit's side files."""
-
-    def __init__(self, plan: Any, config: MergekitConfig, layout: Layout | None) -> None:
-        super().__init__(plan)
-        self.config = config
-        self.layout = layout
-
-    def close(self) -> None:
-        super().close()
-        if self.layout is not None:
-            self.layout.close()
-
-    def _side_files(self, folder: bool) -> tuple[list[Path], dict[str, bytes]]:
-        if not folder:
-            return [], {}
-        if self.layout is None and not (self.config.tokenizer_source or self.config.chat_template):
-            return super()._side_files(folder)
-        return side_files_of(self.config, self.layout, self.plan.dtype)
+def _adapted(recipe: Recipe) -> tuple[Any, list[Any], list[Any]]:
+    """A TOML recipe's base and inputs, with ``adapter =`` entries opened as adapted models."""
+    base: Any = recipe.base
+    inputs: list[Any] = list(recipe.inputs)
+    opened: list[Any] = []
+    try:
+        if "base" in recipe.adapters and base is not None:
+            adapter = recipe.adapters["base"]
+            base = open_model(str(base).removesuffix(f"+{adapter}"), adapter)
+            opened.append(base)
+        for i, path in enumerate(recipe.inputs):
+            if str(i) in recipe.adapters:  # the TOML reader wrote PATH+ADAPTER
+                adapter = recipe.adapters[str(i)]
+                inputs[i] = open_model(path.removesuffix(f"+{adapter}"), adapter)
+                opened.append(inputs[i])
+    except BaseException:
+        for store in opened:
+            store.close()
+        raise
+    return base, inputs, opened
 
 
 def write_recipe(recipe: Recipe, output: str | os.PathLike[str], *, max_shard_size: int | str | None = None,
@@ -186,32 +214,6 @@ def write_recipe(recipe: Recipe, output: str | os.PathLike[str], *, max_shard_si
     """Run a recipe into ``output`` (a folder gets the base's config.json, layer count updated, and tokenizer)."""
     with merge_recipe(recipe, **options) as result:
         return result.save(output, max_shard_size=max_shard_size, progress=progress, overwrite=overwrite)
-
-
-def side_files_of(config: MergekitConfig, layout: Layout | None, dtype: str) -> tuple[list[Path], dict[str, bytes]]:
-    """What mergekit writes beside the tensors: the base's (or first model's) files, config.json with the
-    output's layer count and dtype, the tokenizer of ``tokenizer_source``, ``chat_template`` set."""
-    from mergekit_dpt.io import side_files
-    from mergekit_dpt.io.sidefiles import json_bytes, with_dtype
-
-    first = Path(config.base or config.models()[0])
-    tok = first if config.tokenizer_source in (None, "base") else Path(str(config.tokenizer_source))
-    copy = [p for p in (side_files(first) if first.is_dir() else []) if p.name not in TOKENIZER_FILES]
-    copy += [tok / n for n in TOKENIZER_FILES if (tok / n).is_file()]
-    extra: dict[str, bytes] = {}
-    source = first / "config.json"
-    if source.is_file():
-        doc = json.loads(source.read_text(encoding="utf-8"))
-        if layout is not None:
-            layers = 1 + max((p.layer for p in layout.planned if p.layer is not None), default=-1)
-            doc.update({k: layers for k in ("num_hidden_layers", "n_layer") if k in doc})
-        extra["config.json"] = json_bytes(doc if dtype == "same" else with_dtype(doc, dtype))
-    template = tok / "tokenizer_config.json"
-    if config.chat_template and template.is_file():
-        doc = json.loads(template.read_text(encoding="utf-8"))
-        doc["chat_template"] = config.chat_template
-        extra["tokenizer_config.json"] = json_bytes(doc)
-    return [p for p in copy if p.name not in extra], extra
 
 
 def _fmt(value: Any) -> str:
@@ -233,6 +235,9 @@ def explain_layout(layout: Layout, method: str) -> str:
     lines = [f"{config.label}: merge_method {config.method} (runs as {method}), base_model {config.base or '-'}, "
              f"{len(layout.planned)} output tensors, "
              f"{1 + max((p.layer for p in layout.planned if p.layer is not None), default=-1)} layers"]
+    if layout.vocabulary is not None:
+        lines.append(f"  tokenizer_source {config.tokenizer_source}: {layout.vocabulary.size} tokens; embedding and "
+                     f"LM-head rows re-indexed by token (a token a model lacks: mergekit's fallback rows)")
     groups: dict[tuple[str, str], list[str]] = {}
     for p in layout.planned:
         merge, per_model = layout.mergekit_values(p)
