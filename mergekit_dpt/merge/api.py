@@ -250,7 +250,7 @@ class MergeResult(Mapping[str, torch.Tensor]):
             if extra:
                 meta = json.loads(provenance("merge", **record)[METADATA_KEY])
                 writer.update_metadata({METADATA_KEY: json.dumps({**meta, **extra}, sort_keys=True, default=str)})
-        return self._summary(writer.files, timer() - start, stats, merger.nonfinite)
+        return self._summary(writer.files, timer() - start, stats, merger.nonfinite, record["parameters"])
 
     def _side_files(self, folder: bool) -> tuple[list[Path], dict[str, bytes]]:
         """The files written beside the tensors of a folder output: paths to copy, and files from bytes."""
@@ -259,10 +259,11 @@ class MergeResult(Mapping[str, torch.Tensor]):
         return config_with_dtype(copy, self.plan.dtype)
 
     def _summary(self, files: Sequence[Path], seconds: float, stats: Statistics,
-                 nonfinite: dict[str, dict[str, Any]]) -> MergeSummary:
+                 nonfinite: dict[str, dict[str, Any]], parameters: dict[str, Any]) -> MergeSummary:
+        """``parameters`` as the provenance records them (a per-tensor recipe: the values every group shares)."""
         inputs = self.inputs
         return MergeSummary(
-            method=self.plan.spec.name, parameters=params_to_json(self.plan.params),
+            method=self.plan.spec.name, parameters=parameters,
             output=[str(f) for f in files], tensors_merged=len(inputs.keys), tensors_copied=len(inputs.copied),
             num_params=sum(inputs.numel(k) for k in inputs.keys), seconds=round(seconds, 3),
             statistics=stats.summary(), skipped=sorted(k for k, r in inputs.copied.items() if r == "missing"),

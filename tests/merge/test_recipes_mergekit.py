@@ -233,3 +233,15 @@ def test_gpt2_names_passthrough_renumbers_layers(tmp_path: Path, monkeypatch: py
     out = _state(tmp_path / "out.safetensors")
     assert [float(out[f"transformer.h.{i}.attn.c_attn.weight"][0, 0]) for i in range(4)] == [10, 11, 21, 22]
     assert float(out["transformer.wte.weight"][0, 0]) == 1 and float(out["transformer.ln_f.weight"][0]) == 2
+
+
+def test_summary_of_a_gradient_config_reports_only_shared_parameters(models: Path,
+                                                                       monkeypatch: pytest.MonkeyPatch) -> None:
+    """t varies by tensor in gradient-slerp: the summary (as the provenance) must not report one tensor's t."""
+    monkeypatch.chdir(models)
+    shutil.copy(EXAMPLES / "gradient-slerp.yml", models / "gradient-slerp.yml")
+    summary = write_recipe(load_recipe("gradient-slerp.yml"), models / "out-summary", overwrite=True)
+    with open_checkpoint(models / "out-summary") as ckpt:
+        recorded = json.loads(ckpt.metadata()["mergekit_dpt"])["parameters"]
+    assert "t" not in summary.parameters
+    assert summary.parameters == recorded
