@@ -232,12 +232,14 @@ def worker(args: argparse.Namespace) -> None:
     rank, world = dist.get_rank(), dist.get_world_size()
     torch.manual_seed(0)
     model = TinyLM(args.vocab, args.d_model, args.layers, args.seq)
+    params = sum(p.numel() for p in model.parameters())
     local = args.batch // world
     batches = [(t[rank * local : (rank + 1) * local], y[rank * local : (rank + 1) * local])
                for t, y in make_batches(args.steps, args.batch, args.seq, args.vocab, seed=1)]
     share = 0.5 * max(1, args.steps // 2) / args.virtual_growth_steps
     trainer = DPTTrainer(model, {"lm": lm_loss, "reg": reg_loss}, scope=r"^(embed|pos|encoder)",
                          allocation={"lm": share, "reg": share}, lr=1e-4, progress=False, sharding=args.worker)
+    del model  # the trainer keeps no reference to it: a user of a big model drops it here
     comm = [0.0]
     _time_collectives(trainer, ddp, comm)
     steps: list[float] = []
@@ -247,17 +249,26 @@ def worker(args: argparse.Namespace) -> None:
         now = time.perf_counter()
         steps.append(now - last[0])
         last[0] = now
-        rss[0] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # before result() gathers
+        rss[0] = _peak_rss_mib()  # before result() gathers
 
-    trainer.fit(batches, epochs=1, on_step=on_step)
-    report = {"rank": rank, "state_mib": _state_bytes(trainer) / 2**20, "peak_rss_training_mib": rss[0],
-              "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    built = _peak_rss_mib()
+    result = trainer.fit(batches, epochs=1, on_step=on_step)
+    after_result = _peak_rss_mib()
+    with tempfile.TemporaryDirectory(prefix="bench_dpt_save_") as folder:
+        result.save(folder)
+        saved = _peak_rss_mib()
+    report = {"rank": rank, "state_mib": _state_bytes(trainer) / 2**20, "peak_rss_built_mib": built,
+              "peak_rss_training_mib": rss[0], "peak_rss_result_mib": after_result, "peak_rss_mib": saved,
               "median_step_s": statistics.median(steps[2:] or steps), "dpt_collectives_s": comm[0] / len(steps)}
     every = ddp.gather_objects(report)
     if rank == 0:
         print(json.dumps({"sharding": args.worker, "world": world, "threads": torch.get_num_threads(),
-                          "params": sum(p.numel() for p in model.parameters()), "ranks": every}))
+                          "params": params, "ranks": every}))
     dist.destroy_process_group()
+
+
+def _peak_rss_mib() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 def _time_collectives(trainer: DPTTrainer, ddp: Any, total: list[float]) -> None:
@@ -324,10 +335,13 @@ def fsdp_memory(args: argparse.Namespace) -> dict[str, Any]:
     return {"params": one["params"], "state_mib_world1": one["ranks"][0]["state_mib"],
             "state_mib_fsdp_world1": fsdp1["ranks"][0]["state_mib"], "state_mib_fsdp_world2_per_rank": per_rank,
             "ratio_world2_over_world1": per_rank / one["ranks"][0]["state_mib"],
-            "peak_rss_mib": {"world1": one["ranks"][0]["peak_rss_mib"],
-                             "fsdp_world2": [r["peak_rss_mib"] for r in fsdp2["ranks"]]},
-            "peak_rss_training_mib": {"world1": one["ranks"][0]["peak_rss_training_mib"],
-                                      "fsdp_world2": [r["peak_rss_training_mib"] for r in fsdp2["ranks"]]}}
+            "peak_rss_mib": {k: {"world1": one["ranks"][0][f"peak_rss_{k}mib"],
+                                 "fsdp_world2": [r[f"peak_rss_{k}mib"] for r in fsdp2["ranks"]]}
+                             for k in ("built_", "training_", "result_", "")},
+            "ratio_peak_rss_training": max(r["peak_rss_training_mib"] for r in fsdp2["ranks"])
+            / one["ranks"][0]["peak_rss_training_mib"],
+            "ratio_peak_rss_after_save": max(r["peak_rss_mib"] for r in fsdp2["ranks"])
+            / one["ranks"][0]["peak_rss_mib"]}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -3,7 +3,10 @@
 #
 #   bash benchmarks/gpu_check.sh            # from the repository root, with the venv active or at .venv
 #
-# 1. tests/dpt/test_gpu.py (DPT trainer and exact top-K on cuda; skipped without CUDA)
+# 1. tests/dpt/test_gpu.py (every DPT trainer path on cuda: copies, masks and the reset under each
+#    outside policy, the allocation="auto" probe, resume, joint reasoning, PCGrad/CAGrad, the FSDP path
+#    as a world of one rank over nccl, the exact top-K and its two host syncs per request; skipped
+#    without CUDA), tests/dpt/test_syncs.py (the sync counts, device path forced on the CPU)
 #    and tests/test_gpu_paths.py (merge/analyze --device cuda against the CPU, every method)
 # 2. the paper-config motion model on cuda: training throughput (pretraining, batch 64) and batch-1
 #    latency (the paper: 10.4 ms, 1.65 GFLOPs on an RTX 3090)
@@ -21,7 +24,8 @@ sys.exit(0 if torch.cuda.is_available() else 1)
 PY
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > "$OUT/gpu.txt" || true
 
-timeout 150 python -m pytest tests/dpt/test_gpu.py -q -rs -p no:cacheprovider | tee "$OUT/tests.txt"
+timeout 150 python -m pytest tests/dpt/test_gpu.py tests/dpt/test_syncs.py -q -rs -p no:cacheprovider \
+  | tee "$OUT/tests.txt" || echo "gpu_check: the DPT GPU tests failed (see $OUT/tests.txt)"
 timeout 150 python -m pytest tests/test_gpu_paths.py -q -rs -p no:cacheprovider | tee "$OUT/tests_paths.txt" \
   || echo "gpu_check: tests/test_gpu_paths.py failed (see $OUT/tests_paths.txt)"
 

@@ -121,7 +121,8 @@ def theta0(cfg: Config) -> TinyGPT:
 
 
 def train(cfg: Config, out: Path) -> None:
-    """DPT with FSDP2 on every rank; rank 0 saves the materials into ``out``."""
+    """DPT with FSDP2 on every rank; every rank takes part in ``save`` (one tensor gathered at a time),
+    rank 0 writes the materials into ``out``. The model passed in is not kept by the trainer."""
     rank, world = dist.get_rank(), dist.get_world_size()
     local = cfg.batch // world
     batches = {t: [sequences(cfg, s, cfg.batch, seed=10 * i + s)[rank * local : (rank + 1) * local]

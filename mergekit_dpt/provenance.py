@@ -43,10 +43,16 @@ def provenance(kind: str, **fields: Any) -> dict[str, str]:
         "tool": "mergekit_dpt",
         "version": tool_version(),
         "command": command_line(),
-        "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "created": created(),
     }
     record.update(fields)
     return {"format": "pt", METADATA_KEY: json.dumps(record, sort_keys=True, default=str)}
+
+
+def created() -> str:
+    """The creation time, UTC to the second; ``SOURCE_DATE_EPOCH`` (reproducible builds) fixes it."""
+    epoch = os.environ.get("SOURCE_DATE_EPOCH", "")
+    return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(int(epoch) if epoch.isdigit() else None))
 
 
 def read_provenance(meta: Mapping[str, str]) -> dict[str, Any] | None:

@@ -20,7 +20,6 @@ from __future__ import annotations
 import json
 import os
 import re
-import time
 from collections import Counter
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
@@ -209,21 +208,18 @@ def _report(routes: list[TensorRoute], ranks: Mapping[str, int], saved: list[str
 def _metadata(base: Any, rank: int, min_energy: float | None, seed: int, report: LoraReport,
               extra: Mapping[str, str] | None) -> dict[str, str]:
     """``extra`` plus the provenance record: a record already in ``extra`` (a merge's) gains a ``lora``
-    entry; otherwise a new ``lora_adapter`` record. ``SOURCE_DATE_EPOCH`` fixes its creation time."""
+    entry; otherwise a new ``lora_adapter`` record."""
     from mergekit_dpt.provenance import METADATA_KEY, base_identity, provenance, read_provenance
 
     meta = dict(extra or {})
     fields: dict[str, Any] = {"base": base_identity(base), "rank": rank, "min_energy": min_energy, "seed": seed,
                               "total_error": report.total_error,
                               "left_out": [t.name for t in report.routed("left_out")]}
-    epoch = os.environ.get("SOURCE_DATE_EPOCH")
-    created = {"created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(int(epoch)))} if epoch and \
-        epoch.isdigit() else {}
     existing = read_provenance(meta)
     if existing is not None:
         meta[METADATA_KEY] = json.dumps({**existing, "lora": fields}, sort_keys=True, default=str)
     else:
-        meta.update(provenance(LORA_KIND, **fields, **created))
+        meta.update(provenance(LORA_KIND, **fields))
     return meta
 
 

@@ -1,6 +1,7 @@
 """The outcome of a DPT run: material checkpoints, their masks, the log, and how they are saved.
 
-``DPTResult.save(folder)`` writes (only on rank 0 under ``torchrun``)::
+``DPTResult.save(folder)`` writes (only on rank 0 under ``torchrun``; under FSDP every rank must call
+it: each tensor is gathered in turn and written by rank 0, :mod:`mergekit_dpt.dpt.streamed`)::
 
     folder/base.safetensors          Theta_0, the full state dict the run started from (kind "base")
     folder/<task>.safetensors        the material f_t: its full state dict (kind "material")
@@ -21,7 +22,7 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -30,20 +31,27 @@ import torch
 from torch import nn
 
 from mergekit_dpt.dpt import distributed as ddp
-from mergekit_dpt.dpt.masks import bits, save_mask_file
+from mergekit_dpt.dpt.masks import bits
+from mergekit_dpt.dpt.streamed import ShardedTensors, count_true, infos_of, write_streamed
 from mergekit_dpt.groups import GroupRules, assign_groups
+from mergekit_dpt.io.info import TensorInfo
 from mergekit_dpt.io.owned_files import write_owned
 from mergekit_dpt.provenance import provenance
 
 
 @dataclass
 class DPTResult:
-    """Materials (full state dicts on the CPU), masks (bool, scoped parameters), log and run record."""
+    """Materials (full state dicts on the CPU), masks (bool, scoped parameters), log and run record.
+
+    Under FSDP ``base``, ``materials[t]`` and ``masks[t]`` are
+    :class:`~mergekit_dpt.dpt.streamed.ShardedTensors`: reading one tensor gathers it, a collective
+    that every rank must make in the same order (so must every method here that reads tensors).
+    """
 
     tasks: tuple[str, ...]
-    base: dict[str, torch.Tensor]
-    materials: dict[str, dict[str, torch.Tensor]]
-    masks: dict[str, dict[str, torch.Tensor]]
+    base: Mapping[str, torch.Tensor]
+    materials: dict[str, Mapping[str, torch.Tensor]]
+    masks: dict[str, Mapping[str, torch.Tensor]]
     models: dict[str, nn.Module] = field(repr=False)
     aliases: Mapping[str, tuple[str, ...]] = field(default_factory=dict)
     log: list[dict[str, Any]] = field(default_factory=list, repr=False)
@@ -59,15 +67,15 @@ class DPTResult:
                 out[name] = value.to(wide) - self.base[name].to(wide)
         return out
 
-    def mask_file_tensors(self, task: str) -> dict[str, torch.Tensor]:
+    def mask_file_tensors(self, task: str,
+                          owned: Mapping[str, torch.Tensor] | None = None) -> Mapping[str, torch.Tensor]:
         """What ``task`` may contribute to a merge, keyed by every state_dict name (tied weights under
         each alias): its DPT mask over the scope, plus the coordinates of out-of-scope parameters its
-        copy changed (see :meth:`outside_owned`)."""
-        out = {}
-        for name, mask in {**self.masks[task], **self.outside_owned(task)}.items():
-            for alias in self.aliases.get(name, (name,)):
-                out[alias] = mask
-        return out
+        copy changed (``owned``, default :meth:`outside_owned`). Read lazily (sharded masks are
+        gathered on access)."""
+        owned = self.outside_owned(task) if owned is None else owned
+        return _Aliased({**dict.fromkeys(self.masks[task], self.masks[task]), **dict.fromkeys(owned, owned)},
+                        self.aliases)
 
     def outside_owned(self, task: str) -> dict[str, torch.Tensor]:
         """Out-of-scope coordinates ``task`` contributes: under ``own`` those its copy changed (its own
@@ -75,13 +83,13 @@ class DPTResult:
         counts the shared change once); under ``freeze`` none."""
         config = self.record.get("config") or {}
         policy = config.get("outside", "own")
-        if policy == "freeze" or (policy == "shared" and task != self.tasks[0]):
-            return {}
         out = {}
-        for name in self.record.get("outside_params") or []:
-            changed = bits(self.materials[task][name]) != bits(self.base[name])
-            if bool(changed.any()):
-                out[name] = changed
+        if not (policy == "freeze" or (policy == "shared" and task != self.tasks[0])):
+            material = self.materials[task]
+            for name in self.record.get("outside_params") or []:
+                changed = _changed(material, self.base, name)
+                if bool(changed.any()):
+                    out[name] = changed
         return out
 
     def save(self, folder: str | os.PathLike[str], *, metadata: Mapping[str, str] | None = None) -> dict[str, Path]:
@@ -90,24 +98,28 @@ class DPTResult:
         Returns ``{"base": path, "<task>": path, "<task>.mask": path, "run": path, "log": path}``;
         on ranks other than 0 nothing is written and ``{}`` is returned.
         """
-        if not ddp.is_main():
+        sharded = isinstance(self.base, ShardedTensors)
+        main = ddp.is_main()
+        if not (main or sharded):
             return {}
-        from mergekit_dpt.io import save_file
-
         root = Path(folder)
-        root.mkdir(parents=True, exist_ok=True)
+        if main:
+            root.mkdir(parents=True, exist_ok=True)
         extra = dict(metadata or {})
         if self.rules is not None:
             extra.update(self.rules.to_metadata())
         paths = {"base": root / "base.safetensors"}
-        save_file(self.base, paths["base"], {**provenance("base", run=self.record), **extra})
+        write_streamed(paths["base"], self.base, {**provenance("base", run=self.record), **extra}, main=main)
         for task in self.tasks:
             paths[task] = root / f"{task}.safetensors"
             meta = {**provenance("material", task=task, run=self.record), **extra}
-            save_file(self.materials[task], paths[task], meta)
+            write_streamed(paths[task], self.materials[task], meta, main=main)
             paths[f"{task}.mask"] = root / f"{task}.mask.safetensors"
-            tensors = self.mask_file_tensors(task)
-            save_mask_file(paths[f"{task}.mask"], tensors, self._mask_metadata(task, tensors))
+            owned = self.outside_owned(task)
+            tensors = self.mask_file_tensors(task, owned)
+            write_streamed(paths[f"{task}.mask"], tensors, self._mask_metadata(task, tensors, owned), main=main)
+        if not main:
+            return {}
         paths["run"] = root / "run.json"
         files = {k: p.name for k, p in paths.items()}
         _write_text(paths["run"], json.dumps({**self.record, "files": files}, indent=2, sort_keys=True) + "\n")
@@ -115,14 +127,15 @@ class DPTResult:
         _write_text(paths["log"], "".join(json.dumps(r, sort_keys=True) + "\n" for r in self.log))
         return paths
 
-    def _mask_metadata(self, task: str, tensors: Mapping[str, torch.Tensor]) -> dict[str, str]:
+    def _mask_metadata(self, task: str, tensors: Mapping[str, torch.Tensor],
+                       owned: Mapping[str, torch.Tensor]) -> dict[str, str]:
         schedule = self.record.get("schedule") or {}
         return provenance(
             "mask", task=task, complete=True, scope=self.record.get("scope"),
             scope_size=schedule.get("scope_size"), budget=(schedule.get("budgets") or {}).get(task),
-            scope_count=sum(int(torch.count_nonzero(m)) for m in self.masks[task].values()),
-            outside=sorted(self.outside_owned(task)),
-            count=sum(int(torch.count_nonzero(m)) for m in tensors.values()), run=self.record,
+            scope_count=sum(count_true(self.masks[task]).values()),
+            outside=sorted(owned),
+            count=sum(count_true(tensors).values()), run=self.record,
         )
 
     def group_counts(self, task: str) -> dict[str, int]:
@@ -166,6 +179,46 @@ def _pairwise_overlap(
         for b in tasks[i + 1 :]:
             out[(a, b)] = sum(int(torch.count_nonzero(masks[a][n] & masks[b][n])) for n in masks[a])
     return out
+
+
+def _changed(material: Mapping[str, torch.Tensor], base: Mapping[str, torch.Tensor], name: str) -> torch.Tensor:
+    """Where ``material[name]`` differs from ``base[name]`` bit for bit (sharded: compared on the local
+    shards, then the bool mask is gathered)."""
+    if isinstance(material, ShardedTensors) and isinstance(base, ShardedTensors):
+        here = bits(material.local(name)) != bits(base.local(name))
+        return ShardedTensors({name: here}, {name: material.shards[name]})[name]
+    return bits(material[name]) != bits(base[name])
+
+
+class _Aliased(Mapping[str, torch.Tensor]):
+    """A mask file's tensors: every alias of each name, read from the mapping that holds the name."""
+
+    def __init__(self, sources: Mapping[str, Mapping[str, torch.Tensor]], aliases: Mapping[str, Sequence[str]]) -> None:
+        self._source = {alias: (name, source) for name, source in sources.items()
+                        for alias in aliases.get(name, (name,))}
+
+    def __getitem__(self, alias: str) -> torch.Tensor:
+        name, source = self._source[alias]
+        return source[name]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._source)
+
+    def __len__(self) -> int:
+        return len(self._source)
+
+    def info(self, alias: str) -> TensorInfo:
+        name, source = self._source[alias]
+        found = infos_of(source, [name])[0]
+        return TensorInfo(alias, found.shape, found.dtype)
+
+    def counts(self) -> dict[str, int]:
+        """True entries per alias (each source counted once, sharded ones with one collective)."""
+        per_source: dict[int, dict[str, int]] = {}
+        for _, source in self._source.values():
+            if id(source) not in per_source:
+                per_source[id(source)] = count_true(source)
+        return {alias: per_source[id(source)][name] for alias, (name, source) in self._source.items()}
 
 
 def _write_text(path: Path, text: str) -> None:

@@ -65,7 +65,8 @@ def coverage(fisher: Sequence[torch.Tensor], mass: float) -> float:
     if total <= 0:
         return 0.0
     ordered = torch.sort(flat, descending=True).values
-    needed = int(torch.searchsorted(torch.cumsum(ordered, 0), torch.tensor([mass * total], dtype=torch.float64)))
+    goal = torch.tensor([mass * total], dtype=torch.float64, device=flat.device)
+    needed = int(torch.searchsorted(torch.cumsum(ordered, 0), goal))
     return min(needed + 1, flat.numel()) / flat.numel()
 
 

@@ -22,10 +22,19 @@ their gradients (reduced in fp32) and the optimiser state stay fp32: the selecti
 gradient magnitudes and the reset-outside-mask step restores the fp32 Theta_0 bit for bit.
 
 ``allocation="auto"`` probes the sharded first copy; its coverage is computed from all-reduced
-histograms (:func:`mergekit_dpt.dpt.probe.sharded_coverage`). Not supported with FSDP (a
-ParameterError says so): ``outside="shared"`` (one tensor in several sharded copies) and
-:func:`~mergekit_dpt.dpt.joint_reasoning` (it takes an unsharded model). ``save_state`` and resume
-write and read one file per rank plus a manifest (:mod:`mergekit_dpt.dpt.sharded_state`).
+histograms (:func:`mergekit_dpt.dpt.probe.sharded_coverage`). ``outside="shared"``: FSDP cannot
+shard one tensor inside several copies, so every copy holds its own shards of the shared
+parameters and, after each task's step, the other copies take that task's values (a local copy of
+the shards, :meth:`mergekit_dpt.dpt.copies.TaskCopy.share`): the arithmetic of one shared tensor
+updated by every task's optimiser in turn. :func:`~mergekit_dpt.dpt.joint_reasoning` takes
+``sharding`` too. ``save_state`` and resume write and read one file per rank plus a manifest
+(:mod:`mergekit_dpt.dpt.sharded_state`).
+
+Memory. Theta_0 is kept as local shards too (:func:`local_theta0`: rank 0's weights broadcast one
+tensor at a time, each rank keeping its rows), and the materials of ``result()`` are read and
+written one gathered tensor at a time (:mod:`mergekit_dpt.dpt.streamed`). What stays whole on
+every rank is the user's model (the trainer keeps no reference to it: drop it after building the
+trainer to free it) and the buffers.
 """
 
 from __future__ import annotations
@@ -33,18 +42,14 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import torch
 import torch.distributed as dist
 from torch import nn
 
-from mergekit_dpt.dpt.scope import Outside
 from mergekit_dpt.errors import ParameterError
 from mergekit_dpt.select import Allocation, Collective, EligiblePool, sharded_topk
-
-if TYPE_CHECKING:
-    from mergekit_dpt.dpt.config import DPTConfig
 
 WrapPolicy = Callable[[str, nn.Module], bool]  # (qualified name, module) -> wrap it in its own FSDP unit
 
@@ -95,11 +100,12 @@ def block_policy(root: nn.Module) -> list[str]:
     return chosen
 
 
-def shard_module(module: nn.Module, options: FSDP) -> nn.Module:
-    """Wrap ``module`` (in place) with ``fully_shard``: the policy's units, deepest first, then the root."""
+def shard_module(module: nn.Module, options: FSDP, device: torch.device | None = None) -> nn.Module:
+    """Wrap ``module`` (in place) with ``fully_shard``: the policy's units, deepest first, then the root.
+    ``device``: where the shards will live (default: the parameters' device; give it for a meta module)."""
     from torch.distributed.fsdp import fully_shard
 
-    mesh = options.mesh if options.mesh is not None else default_mesh(module)
+    mesh = options.mesh if options.mesh is not None else default_mesh(module, device)
     if mesh.ndim != 1 or mesh.size() != dist.get_world_size():
         raise ParameterError(f"DPT's FSDP sharding needs a 1-D device mesh over all {dist.get_world_size()} ranks, "
                              f"got a mesh of shape {tuple(mesh.shape)}")
@@ -117,13 +123,14 @@ def shard_module(module: nn.Module, options: FSDP) -> nn.Module:
     return module
 
 
-def default_mesh(module: nn.Module) -> Any:
+def default_mesh(module: nn.Module, device: torch.device | None = None) -> Any:
     from torch.distributed.device_mesh import init_device_mesh
 
     if not (dist.is_available() and dist.is_initialized()):
         raise ParameterError("sharding='fsdp' needs torch.distributed initialised: launch with torchrun and call "
                              "mergekit_dpt.dpt.init_from_env() before building the trainer")
-    device = next((p.device for p in module.parameters()), torch.device("cpu"))
+    if device is None:
+        device = next((p.device for p in module.parameters()), torch.device("cpu"))
     return init_device_mesh(device.type, (dist.get_world_size(),))
 
 
@@ -190,16 +197,25 @@ class ShardedAllocator:
                stream: str) -> Allocation:
         if count <= 0:
             return Allocation({}, 0, 0.0, True)
-        values, eligible, device = {}, {}, torch.device("cpu")
-        for name in self.names:  # the selector's histograms live on the CPU: one copy per tensor
-            mask = pool.full(name)
-            device = mask.device
-            eligible[name] = mask.cpu()
-            grad = grads.get(name)
-            values[name] = local(grad).detach().float().cpu() if grad is not None else torch.zeros(self.shapes[name])
-        found = sharded_topk(values, self.names, count, self.comm, eligible)
-        index = {n: i.to(device) for n, i in found.index.items()}
-        return Allocation(index, found.count, found.threshold, False)
+        masks = {n: pool.full(n) for n in self.names}
+        device = next(iter(masks.values())).device
+        values = {n: local(g).detach().float() if (g := grads.get(n)) is not None
+                  else torch.zeros(self.shapes[n], device=device) for n in self.names}
+        if device.type == "cpu":  # the selector's histograms live on the CPU: views, no copy
+            found = sharded_topk(values, self.names, count, self.comm, masks)
+            return Allocation(dict(found.index), found.count, found.threshold, False)
+        found = sharded_topk(_to_host(values), self.names, count, self.comm, _to_host(masks))
+        names = [n for n in self.names if n in found.index]  # one copy back, split on the device
+        flat = torch.cat([found.index[n] for n in names]).to(device) if names else None
+        parts = flat.split([found.index[n].numel() for n in names]) if flat is not None else ()
+        return Allocation(dict(zip(names, parts)), found.count, found.threshold, False)
+
+
+def _to_host(tensors: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """Device tensors on the CPU in one copy (one sync), as views of it in their shapes."""
+    names = list(tensors)
+    flat = torch.cat([tensors[n].reshape(-1) for n in names]).cpu()
+    return {n: part.view(tensors[n].shape) for n, part in zip(names, flat.split([tensors[n].numel() for n in names]))}
 
 
 @torch.no_grad()
@@ -214,6 +230,7 @@ def gather_full(tensor: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
     from torch.distributed.tensor import DTensor
 
     raw = tensor.view(torch.uint8) if tensor.dtype == torch.bool else tensor  # collectives move bytes
+    raw = raw.to(local(like).device)  # a shard kept on the CPU joins the mesh's device
     stride = torch.empty(like.shape, device="meta").stride()
     mesh, placements = getattr(like, "device_mesh"), getattr(like, "placements")  # noqa: B009 (a DTensor)
     wrapped = DTensor.from_local(raw, mesh, placements, run_check=False, shape=like.shape, stride=stride)
@@ -221,15 +238,31 @@ def gather_full(tensor: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
     return full.view(torch.bool) if tensor.dtype == torch.bool else full
 
 
-def local_anchors(base: Mapping[str, torch.Tensor], like: Mapping[str, torch.Tensor], rank: int, world: int,
-                  device: torch.device) -> dict[str, torch.Tensor]:
-    """Theta_0's local shards: for each parameter of ``like`` (unsharded), this rank's flat range of ``base``."""
-    out = {}
-    for name, param in like.items():
-        start, numel = shard_range(param, rank, world)
-        shape = (numel // max(1, math.prod(param.shape[1:])), *param.shape[1:]) if param.dim() else ()
-        flat = base[name].reshape(-1)[start : start + numel]
-        out[name] = flat.reshape(shape).to(device, copy=True)
+def local_rows(full: torch.Tensor, rank: int, world: int) -> torch.Tensor:
+    """This rank's dim-0 shard of the unsharded ``full`` (FSDP2's layout, :func:`shard_range`), a copy."""
+    start, numel = shard_range(full, rank, world)
+    shape = (numel // max(1, math.prod(full.shape[1:])), *full.shape[1:]) if full.dim() else ()
+    return full.reshape(-1)[start : start + numel].reshape(shape).clone()
+
+
+@torch.no_grad()
+def local_theta0(model: nn.Module, rank: int, world: int, comm: torch.device) -> dict[str, torch.Tensor]:
+    """Theta_0 of every state_dict entry as this rank keeps it: rank 0's value broadcast one tensor
+    at a time (through ``comm``, the collectives' device); parameters as their local dim-0 shard,
+    buffers whole. On the CPU; tied weights are one tensor."""
+    params = {id(p) for p in model.parameters()}
+    out: dict[str, torch.Tensor] = {}
+    seen: dict[int, torch.Tensor] = {}
+    for name, value in model.state_dict(keep_vars=True).items():
+        if id(value) in seen:
+            out[name] = seen[id(value)]
+            continue
+        full = value.detach().to(comm, copy=True)
+        if world > 1:
+            dist.broadcast(full, src=0)
+        kept = local_rows(full, rank, world) if id(value) in params else full
+        out[name] = seen[id(value)] = kept.cpu() if kept.device.type != "cpu" else kept
+        del full
     return out
 
 
@@ -249,13 +282,6 @@ def global_counts(counts: Mapping[str, int], device: torch.device) -> dict[str, 
     total = torch.tensor([counts[n] for n in names], dtype=torch.int64)
     collective(device).all_reduce(total)
     return dict(zip(names, (int(v) for v in total.tolist())))
-
-
-def check_fsdp_options(cfg: DPTConfig) -> None:
-    """ParameterError for the options FSDP sharding does not support (see the module docstring)."""
-    if cfg.outside is Outside.SHARED:
-        raise ParameterError("outside='shared' makes one tensor part of every task copy, which FSDP cannot shard "
-                             "per copy; use outside='own' or 'freeze' with sharding='fsdp'")
 
 
 def global_totals(masks: Any, device: torch.device) -> None:

@@ -58,6 +58,7 @@ def dpt_step(
         if f.scheduler is not None:
             f.scheduler.step()
         f.masked.restore()  # outside M_t: Theta_0, bit for bit, whatever the optimiser did
+        f.share()  # outside="shared" under FSDP: the other copies take f_t's shared parameters
         out[task] = loss.detach()
     return out
 

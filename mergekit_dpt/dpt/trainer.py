@@ -56,6 +56,7 @@ from mergekit_dpt.dpt.resume import (
 from mergekit_dpt.dpt.scope import Outside, ScopeSpec, describe_scope, plan_params
 from mergekit_dpt.dpt.state import capture_rng
 from mergekit_dpt.dpt.step import LossFn, dpt_step
+from mergekit_dpt.dpt.streamed import ShardedTensors
 from mergekit_dpt.dpt.topk import Allocator, TopKAllocator
 from mergekit_dpt.errors import ParameterError
 from mergekit_dpt.groups import GroupRules
@@ -123,8 +124,6 @@ class DPTTrainer:
         )
         self.losses = dict(tasks)
         self.sharding = shd.parse_sharding(sharding)
-        if self.sharding is not None:
-            shd.check_fsdp_options(self.cfg)
         self.device = torch.device(device) if device is not None else _device_of(model)
         self.plan = plan_params(model, scope)
         self.scope_description = describe_scope(scope)
@@ -144,20 +143,23 @@ class DPTTrainer:
 
     def _build(self, model: nn.Module, optimizer: OptimizerFactory | None, scheduler: SchedulerFactory | None) -> None:
         """Theta_0, the masks, the task copies (broadcast from rank 0) and the allocator."""
-        self.base = _snapshot(model)
         params = dict(model.named_parameters())
         scoped = {n: params[n] for n in self.plan.scoped}
-        self.theta0 = theta0_digest({n: self.base[n] for n in self.plan.scoped})
+        self.allocator: Allocator
         if self.sharding is None:
+            self.base = _snapshot(model)
+            self.theta0 = theta0_digest({n: self.base[n] for n in self.plan.scoped})
             self.anchors = {n: self.base[n].to(self.device) for n in scoped}  # no copy on the CPU
-        else:  # this rank's shards (FSDP2's dim-0 layout, checked once the copies are sharded)
-            self.anchors = shd.local_anchors(self.base, scoped, ddp.rank(), ddp.world_size(), self.device)
+        else:  # this rank's shards of Theta_0 (FSDP2's dim-0 layout, checked once the copies are sharded)
+            self.base = shd.local_theta0(model, ddp.rank(), ddp.world_size(), ddp.comm_device(self.device))
+            self.theta0 = ddp.gather_objects(theta0_digest(scoped) if ddp.is_main() else "")[0]  # rank 0's weights
+            self.anchors = {n: self.base[n].to(self.device) for n in scoped}
         shapes = {n: self.anchors[n].shape for n in scoped}
         self.masks = MaskSet(self.cfg.tasks, shapes, self.device, sum(p.numel() for p in scoped.values()))
         self.copies: dict[str, TaskCopy] = make_copies(
-            model, self.plan, self.cfg, self.masks, self.anchors, self.device, optimizer, scheduler, self.sharding
+            model, self.plan, self.cfg, self.masks, self.anchors, self.device, optimizer, scheduler, self.sharding,
+            self.base,
         )
-        self.allocator: Allocator
         if self.sharding is None:
             for c in self.copies.values():
                 ddp.broadcast_module(c.module)
@@ -294,20 +296,25 @@ class DPTTrainer:
     def result(self) -> DPTResult:
         """The materials (full state dicts), masks, log and run record as they are now.
 
-        Under FSDP every rank must call it (each tensor is gathered in turn, a collective); every rank
-        gets the full materials and masks on the CPU.
+        Under FSDP the materials, masks and Theta_0 are :class:`~mergekit_dpt.dpt.streamed.ShardedTensors`:
+        reading a tensor gathers it (a collective every rank must join, in the same order), and
+        :meth:`DPTResult.save` streams them, so no rank ever holds a whole material.
         """
-        first = self.copies[self.cfg.tasks[0]].scoped
+        first = self.copies[self.cfg.tasks[0]]
+        base: Mapping[str, torch.Tensor]
+        materials: dict[str, Mapping[str, torch.Tensor]]
+        masks: dict[str, Mapping[str, torch.Tensor]]
+        if self.sharding is None:
+            base = self.base
+            materials = {t: shd.gather_state(c.module) for t, c in self.copies.items()}
+            masks = {t: shd.gather_masks(self.masks.masks[t], first.scoped) for t in self.cfg.tasks}
+        else:
+            base = ShardedTensors(self.base, first.module.state_dict())
+            materials = {t: ShardedTensors(c.module.state_dict()) for t, c in self.copies.items()}
+            masks = {t: ShardedTensors(self.masks.masks[t], first.scoped) for t in self.cfg.tasks}
         return DPTResult(
-            tasks=self.cfg.tasks,
-            base=self.base,
-            materials={t: shd.gather_state(c.module) for t, c in self.copies.items()},
-            masks={t: shd.gather_masks(self.masks.masks[t], first) for t in self.cfg.tasks},
-            models=self.models,
-            aliases=self.plan.aliases,
-            log=list(self.log.records),
-            record=self.record(),
-            rules=self.rules,
+            tasks=self.cfg.tasks, base=base, materials=materials, masks=masks, models=self.models,
+            aliases=self.plan.aliases, log=list(self.log.records), record=self.record(), rules=self.rules,
         )
 
     def record(self) -> dict[str, Any]:
@@ -371,7 +378,6 @@ class DPTTrainer:
         if info.phase == "growth":
             record["groups"] = {t: self.log.group_counts(self._counts(t)) for t in self.cfg.tasks}
         return record
-
 
     def _counts(self, task: str) -> dict[str, int]:
         """|M_t| per scoped tensor (summed over the shards under FSDP: a collective)."""

@@ -147,11 +147,6 @@ def merge_record(plan: MergePlan) -> dict[str, Any]:
         "inputs": tasks, "copied_from_base": copied, "nonfloat_differs": inputs.nonfloat_differs,
         "left_out": inputs.left_out, "allow_nonfinite": inputs.allow_nonfinite,
     }
-    epoch = os.environ.get("SOURCE_DATE_EPOCH")
-    if epoch and epoch.isdigit():  # reproducible builds: a fixed creation time gives bit-identical files
-        import time
-
-        record["created"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(int(epoch)))
     return record
 
 

@@ -18,10 +18,20 @@ among them and the answer follows exactly from the gathered keys. When the hint 
 than k), the gather is retried once with a much lower hint, then the streamed radix selection of
 :mod:`mergekit_dpt.select` answers. The hint changes the speed only, never the result;
 ``tests/dpt/test_topk.py`` checks every path against ``select_topk``.
+
+Host syncs. On a device every ``nonzero``, boolean index or ``int(tensor)`` waits for the stream.
+For gradients on a device the gather counts its candidates per tensor first (one sync for all
+tensors), reads them with ``nonzero_static`` at the known sizes, places the exact cut on the device
+(k-th value, ties by a cumulative count in position order) and brings back the threshold, the next
+hint and the per-tensor counts in one more sync: two per request, whatever the number of tensors
+(``tests/dpt/test_syncs.py`` counts them). Only a gather past its limit (then pruned) and the radix
+fallback sync more.
 """
 
 from __future__ import annotations
 
+import math
+import struct
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Protocol
@@ -87,18 +97,21 @@ class TopKAllocator:
     """Exact top-k requests over a fixed scope of tensors, with per-stream hints.
 
     ``gather_factor`` and ``gather_min`` bound a gather before it is pruned (see the module
-    docstring); they change the speed only, never the answer.
+    docstring); they change the speed only, never the answer. ``few_syncs``: answer the hinted
+    gather with two host syncs per request whatever the number of tensors (default: for gradients on
+    a device such as cuda; the CPU path, with no syncs to save, avoids its second elementwise pass).
     """
 
     def __init__(
         self, names: Sequence[str], shapes: Mapping[str, torch.Size], dtypes: Mapping[str, torch.dtype], *,
-        gather_factor: int = GATHER_FACTOR, gather_min: int = GATHER_MIN,
+        gather_factor: int = GATHER_FACTOR, gather_min: int = GATHER_MIN, few_syncs: bool | None = None,
     ) -> None:
         self.names = list(names)
         self.shapes = dict(shapes)
         self.kdtype = key_dtype(dtypes[n] for n in self.names)
         self.hints: dict[str, float] = {}  # per request stream (saved with a training state)
         self.gather_factor, self.gather_min = gather_factor, gather_min
+        self.few_syncs = few_syncs  # None: the two-sync gather for gradients off the CPU
         self._scratch: dict[torch.dtype, torch.Tensor] = {}
 
     def select(
@@ -112,7 +125,14 @@ class TopKAllocator:
         for attempt in (hint, hint * RETRY_FACTOR):
             if not attempt > 0.0:  # also catches NaN
                 break
-            gathered = self._gather(grads, attempt, count, pool, limit)
+            if self._device_path(grads):
+                found = self._few_syncs(grads, _key_of(attempt, self.kdtype), count, pool, limit)
+                if not isinstance(found, int):
+                    self.hints[stream] = found[1]
+                    return found[0]
+                if found < count:
+                    continue  # too few: retry lower
+            gathered = self._gather(grads, attempt, count, pool, limit)  # (on a device: too many, pruned)
             if gathered is None:  # a tie too large to prune: let the radix selection handle it
                 break
             if gathered.total >= count:
@@ -122,6 +142,63 @@ class TopKAllocator:
         alloc = self._radix(grads, count, pool)
         self.hints[stream] = alloc.threshold * RADIX_BACKOFF
         return alloc
+
+    def _device_path(self, grads: Mapping[str, torch.Tensor | None]) -> bool:
+        if self.few_syncs is not None:
+            return self.few_syncs
+        return any(g is not None and g.device.type != "cpu" for g in grads.values())
+
+    def _few_syncs(self, grads: Mapping[str, torch.Tensor | None], hint_key: int, count: int, pool: EligiblePool,
+                   limit: int) -> tuple[Allocation, float] | int:
+        """The hinted gather in two host syncs, whatever the number of tensors (for devices, where a
+        sync stalls the stream): a counting pass (one ``tolist``), then the candidates' indices with
+        known sizes (``nonzero_static``), the exact cut on the device and one ``tolist`` of the
+        threshold, the next hint and the per-tensor counts. Returns the answer and the next hint, or
+        the number of candidates when it is not in ``[count, limit]`` (the caller falls back)."""
+        names, counts = [], []
+        for name in self.names:
+            grad = grads.get(name)
+            if grad is not None:
+                names.append(name)
+                counts.append(torch.count_nonzero(self._candidates(name, grad, hint_key, pool)[1]))
+        found = [int(c) for c in torch.stack(counts).tolist()] if counts else []  # sync 1
+        total = sum(found)
+        if total < count or total > limit:
+            return total
+        index, keys = [], []
+        for name, size in zip(names, found):
+            if size:
+                flat_keys, above = self._candidates(name, grads[name], hint_key, pool)  # type: ignore[arg-type]
+                where = torch.nonzero_static(above, size=size).reshape(-1)
+                index.append(where)
+                keys.append(flat_keys[where])
+        pool_keys = torch.cat(keys)  # candidates in position order
+        threshold = torch.kthvalue(pool_keys, total - count + 1).values
+        above, ties = pool_keys > threshold, pool_keys == threshold
+        keep = above | (ties & (torch.cumsum(ties, 0) <= count - above.sum()))  # exactly count, ties by position
+        rank = min(HINT_RANK * count, total)
+        hint = torch.kthvalue(pool_keys, total - rank + 1).values
+        kept = torch.stack([part.sum() for part in keep.split([s for s in found if s])])
+        host = torch.cat([threshold.view(1).long(), hint.view(1).long(), kept]).tolist()  # sync 2
+        positions = torch.nonzero_static(keep, size=count).reshape(-1)
+        chosen: dict[str, torch.Tensor] = {}
+        offset, start = 0, 0
+        for name, where, n_kept in zip([n for n, s in zip(names, found) if s], index, host[2:]):
+            if n_kept:
+                chosen[name] = where[positions[start : start + n_kept] - offset]
+            offset, start = offset + where.numel(), start + n_kept
+        if total >= HINT_RANK * count:
+            next_hint = _to_float(int(host[1]), self.kdtype)
+        else:
+            next_hint = _to_float(hint_key, self.kdtype) * HINT_BACKOFF
+        return Allocation(chosen, count, _to_float(int(host[0]), self.kdtype), True), next_hint
+
+    def _candidates(self, name: str, grad: torch.Tensor, hint_key: int,
+                    pool: EligiblePool) -> tuple[torch.Tensor, torch.Tensor]:
+        """(flat keys, eligible keys >= the hint) of one tensor, in the reused buffers."""
+        keys = self._keys(grad.detach())
+        above = torch.ge(keys, hint_key, out=self._buffer(torch.bool, keys.numel(), keys.device))
+        return keys, above.logical_and_(pool.full(name).reshape(-1))
 
     def _buffer(self, dtype: torch.dtype, n: int, device: torch.device) -> torch.Tensor:
         """A reused flat scratch buffer (fresh large allocations page-fault on every step)."""
@@ -179,10 +256,21 @@ class TopKAllocator:
 
 
 def _key_of(value: float, kdtype: torch.dtype) -> int:
-    """The integer key of a non-negative magnitude (inverse of ``key_to_float``)."""
+    """The integer key of a non-negative magnitude (inverse of ``key_to_float``; on the host, no tensor)."""
     if kdtype == torch.int64:
-        return int(torch.tensor([value], dtype=torch.float64).view(torch.int64)[0])
-    return int(torch.tensor([value], dtype=torch.float32).view(torch.int32)[0])
+        return int(struct.unpack("<q", struct.pack("<d", value))[0])
+    try:
+        packed = struct.pack("<f", value)  # rounds to the nearest float32, as torch does
+    except OverflowError:
+        packed = struct.pack("<f", math.inf)
+    return int(struct.unpack("<i", packed)[0])
+
+
+def _to_float(key: int, kdtype: torch.dtype) -> float:
+    """``key_to_float`` on the host, no tensor."""
+    if kdtype == torch.int64:
+        return float(struct.unpack("<d", struct.pack("<q", key))[0])
+    return float(struct.unpack("<f", struct.pack("<i", key))[0])
 
 
 def _from_gathered(gathered: _Gathered, count: int, kdtype: torch.dtype) -> tuple[Allocation, float]:

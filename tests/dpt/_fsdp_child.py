@@ -5,8 +5,10 @@
 
 Each rank gets one half of every global batch; the single-process reference (``run_reference``)
 feeds both halves as two chunks of one batch (the mean of the halves' mean losses), which is the
-gradient FSDP's reduce-scatter averages. One launch runs three times: fp32 into ``OUT/fp32``, with
-bf16 mixed precision (fp32 reduce) into ``OUT/bf16``, with ``allocation="auto"`` into ``OUT/auto``.
+gradient FSDP's reduce-scatter averages. One launch runs four times: fp32 into ``OUT/fp32``, with
+bf16 mixed precision (fp32 reduce) into ``OUT/bf16``, with ``allocation="auto"`` into ``OUT/auto``,
+with ``outside="shared"`` into ``OUT/shared``; then :func:`joint_reasoning` with fixed masks
+(:func:`joint_masks`) into ``OUT/joint`` (``state.safetensors``, ``losses.json``).
 With ``--state`` it runs the fp32 run with a sharded state every 2 steps, rank 0 SIGKILLing itself
 after step ``--kill-at`` (rerun, it resumes), then the same run uninterrupted. The vocabulary (13
 rows) and MLP width (21) are odd, so dim-0 shards are uneven: rank 0 holds ``ceil(d0 / 2)`` rows,
@@ -32,7 +34,7 @@ ROOT = Path(__file__).resolve().parents[2]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from mergekit_dpt.dpt import DPTResult, DPTTrainer, StepInfo, init_from_env  # noqa: E402
+from mergekit_dpt.dpt import DPTResult, DPTTrainer, JointResult, StepInfo, init_from_env, joint_reasoning  # noqa: E402
 from mergekit_dpt.dpt.sharding import FSDP, local  # noqa: E402
 
 VOCAB, WIDTH, HEADS, MLP, BLOCKS, SEQ = 13, 14, 2, 21, 3, 6
@@ -103,20 +105,47 @@ def global_batches(task: str, rank: int | None) -> list[list[torch.Tensor]]:
     return out
 
 
-def trainer(sharding: Any = "none", allocation: Any = None) -> DPTTrainer:
+def trainer(sharding: Any = "none", allocation: Any = None, outside: str = "own") -> DPTTrainer:
     tasks = {"a": lm_loss("head_a"), "b": lm_loss("head_b")}
     return DPTTrainer(TinyLM(), tasks, scope=r"^(tok|blocks)\.", allocation=allocation or {"a": 0.3, "b": 0.3},
                       forced_overlap=0.1, lr={"a": 0.01, "b": 0.02}, train_mode=False, progress=False,
-                      sharding=sharding)
+                      sharding=sharding, outside=outside)
+
+
+def joint_masks() -> dict[str, torch.Tensor]:
+    """Fixed masks for joint reasoning: about half of every tensor of the blocks and the embedding,
+    ``blocks.0.qkv.weight`` whole (a tensor that must stay frozen), the heads free. The key part of
+    every qkv bias is covered: its exact gradient is zero (softmax ignores a shift shared by all
+    keys), and Adam would turn the float noise there into lr-sized steps that depend on the order of
+    the sums, i.e. on the world size."""
+    gen = torch.Generator().manual_seed(3)
+    out = {}
+    for name, param in TinyLM().named_parameters():
+        if name.startswith(("tok.", "blocks.")):
+            out[name] = torch.rand(param.shape, generator=gen) < 0.5
+            if name.endswith("qkv.bias"):
+                out[name][WIDTH : 2 * WIDTH] = True
+    out["blocks.0.qkv.weight"] = torch.ones_like(out["blocks.0.qkv.weight"])
+    return out
+
+
+def joint_loss(model: nn.Module, chunks: list[torch.Tensor]) -> torch.Tensor:
+    return lm_loss("head_a")(model, chunks) + lm_loss("head_b")(model, chunks)
+
+
+def run_joint(rank: int | None, sharding: Any = "none") -> JointResult:
+    """Joint reasoning over the masks of :func:`joint_masks` on task a's batches (rank None: one process)."""
+    return joint_reasoning(TinyLM(), [joint_masks()], joint_loss, global_batches("a", rank), epochs=EPOCHS,
+                           lr=0.01, sharding=sharding)
 
 
 def loaders(rank: int | None) -> dict[str, list[list[torch.Tensor]]]:
     return {t: global_batches(t, rank) for t in ("a", "b")}
 
 
-def run_reference(allocation: Any = None) -> DPTResult:
+def run_reference(allocation: Any = None, outside: str = "own") -> DPTResult:
     """The single-process run the 2-process run must reproduce."""
-    return trainer(allocation=allocation).fit(loaders(None), epochs=EPOCHS)
+    return trainer(allocation=allocation, outside=outside).fit(loaders(None), epochs=EPOCHS)
 
 
 def _outside_equal(t: DPTTrainer) -> dict[str, bool]:
@@ -131,8 +160,8 @@ def _outside_equal(t: DPTTrainer) -> dict[str, bool]:
     return out
 
 
-def run_fsdp(out: Path, options: FSDP, allocation: Any = None) -> None:
-    t = trainer(options, allocation)
+def run_fsdp(out: Path, options: FSDP, allocation: Any = None, outside: str = "own") -> None:
+    t = trainer(options, allocation, outside)
     result = t.fit(loaders(torch.distributed.get_rank()), epochs=EPOCHS)
     checks = [None] * torch.distributed.get_world_size()
     torch.distributed.all_gather_object(checks, _outside_equal(t))
@@ -177,6 +206,14 @@ def main() -> int:
     bf16 = MixedPrecisionPolicy(param_dtype=torch.bfloat16, reduce_dtype=torch.float32)
     run_fsdp(args.out / "bf16", FSDP(mixed_precision=bf16))
     run_fsdp(args.out / "auto", FSDP(), "auto")
+    run_fsdp(args.out / "shared", FSDP(), outside="shared")
+    joint = run_joint(torch.distributed.get_rank(), FSDP())
+    state = joint.state_dict()  # gathered on every rank
+    if torch.distributed.get_rank() == 0:
+        from mergekit_dpt.io import save_file
+
+        save_file(state, args.out / "joint" / "state.safetensors")
+        (args.out / "joint" / "losses.json").write_text(json.dumps(joint.losses))
     torch.distributed.destroy_process_group()
     return 0
 

@@ -4,6 +4,7 @@ global batches, and parameters equal up to floating-point reduction order."""
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 
 import pytest
@@ -54,6 +55,10 @@ def test_fsdp_two_processes_equal_one_process(runs: Path) -> None:
             assert sorted(ckpt.keys()) == sorted(reference.mask_file_tensors(task))
             for name, mask in reference.masks[task].items():
                 assert torch.equal(ckpt.get_tensor(name), mask), (task, name)  # identical masks
+            meta = json.loads(ckpt.metadata()["mergekit_dpt"])  # counts summed over the shards, not gathered
+            assert meta["scope_count"] == sum(int(m.sum()) for m in reference.masks[task].values())
+            assert meta["count"] == sum(int(m.sum()) for m in reference.mask_file_tensors(task).values())
+            assert meta["outside"] == sorted(reference.outside_owned(task))
         with open_checkpoint(out / f"{task}.safetensors") as ckpt:
             assert sorted(ckpt.keys()) == sorted(reference.materials[task])
             for name, value in reference.materials[task].items():
@@ -92,6 +97,42 @@ def test_fsdp_auto_allocation_probe_equals_one_process(runs: Path) -> None:
                 assert torch.equal(ckpt.get_tensor(name), mask), (task, name)
 
 
+def test_fsdp_shared_outside_equals_one_process(runs: Path) -> None:
+    """``outside="shared"``: every copy's shards of the shared heads follow the one shared tensor of a
+    single process (each task's optimiser in turn); masks identical."""
+    reference = child.run_reference(outside="shared")
+    out = runs / "shared"
+    _outside_mask_is_theta0(out)
+    for task in reference.tasks:
+        with open_checkpoint(out / f"{task}.mask.safetensors") as ckpt:
+            assert sorted(ckpt.keys()) == sorted(reference.mask_file_tensors(task))
+            for name, mask in reference.mask_file_tensors(task).items():
+                assert torch.equal(ckpt.get_tensor(name), mask), (task, name)
+        with open_checkpoint(out / f"{task}.safetensors") as ckpt:
+            for name, value in reference.materials[task].items():
+                assert torch.allclose(ckpt.get_tensor(name), value, rtol=0, atol=TOLERANCE), (task, name)
+    with open_checkpoint(out / "a.safetensors") as a, open_checkpoint(out / "b.safetensors") as b:
+        for name in ("head_a.weight", "head_b.bias"):  # one shared value in both materials
+            assert bits_equal(a.get_tensor(name), b.get_tensor(name)), name
+
+
+def test_fsdp_joint_reasoning_equals_one_process(runs: Path) -> None:
+    """Joint reasoning sharded: covered coordinates bit-identical to Theta_0, the rest (and the loss
+    curve) as in one process on the same global batches, within the reduction-order tolerance."""
+    reference = child.run_joint(None)
+    want, theta0, masks = reference.state_dict(), child.TinyLM().state_dict(), child.joint_masks()
+    losses = json.loads((runs / "joint" / "losses.json").read_text())
+    assert losses == pytest.approx(reference.losses, abs=TOLERANCE)
+    with open_checkpoint(runs / "joint" / "state.safetensors") as ckpt:
+        assert sorted(ckpt.keys()) == sorted(want)
+        for name, value in want.items():
+            got = ckpt.get_tensor(name)
+            assert torch.allclose(got, value, rtol=0, atol=TOLERANCE), name
+            if name in masks:
+                assert bits_equal(got[masks[name]], theta0[name][masks[name]]), name
+    assert not torch.equal(want["head_a.weight"], theta0["head_a.weight"])  # something did train
+
+
 def test_shard_range_is_fsdp2_dim0_chunking() -> None:
     p = torch.empty(5, 3)  # ceil(5 / 2) = 3 rows on rank 0, 2 on rank 1
     assert [shard_range(p, r, 2) for r in range(2)] == [(0, 9), (9, 6)]
@@ -111,25 +152,29 @@ def test_sharding_option_errors() -> None:
     tasks = {"a": loss_a, "b": loss_b}
     with pytest.raises(ParameterError, match="torchrun"):  # not under torchrun
         DPTTrainer(TinyNet(), tasks, scope=r"^trunk\.", sharding="fsdp", progress=False)
-    with pytest.raises(ParameterError, match="outside='shared'"):
-        DPTTrainer(TinyNet(), tasks, scope=r"^trunk\.", outside="shared", sharding="fsdp", progress=False)
 
 
-@pytest.mark.parametrize("outside", ["own", "freeze"])
-def test_fsdp_world_of_one_equals_unsharded(tmp_path: Path, outside: str) -> None:
+@pytest.mark.parametrize("outside", ["own", "freeze", "shared"])
+def test_fsdp_world_of_one_equals_unsharded(tmp_path: Path, outside: str, monkeypatch: pytest.MonkeyPatch) -> None:
     """In this process, as a world of one rank: the FSDP code path (DTensor shards, sharded selection,
-    gathering) gives the unsharded trainer's masks and weights."""
+    streamed gathering and writing) gives the unsharded trainer's masks and weights, and the files
+    of ``save()`` are byte for byte the unsharded run's (Theta_0 and masks; materials up to the
+    tolerance, as the step arithmetic may differ in the last bits)."""
     import torch.distributed as dist
 
     from tests.dpt.dpthelpers import dataset
 
+    fixed = time.gmtime(1_700_000_000)  # the provenance date: the two runs may be a second apart
+    monkeypatch.setattr("mergekit_dpt.provenance.time.gmtime", lambda *args: fixed)
     loader = torch.utils.data.DataLoader(dataset(48, seed=1), batch_size=12)
 
     def run(sharding: str) -> dict[str, dict[str, torch.Tensor]]:
         trainer = DPTTrainer(TinyNet(), {"a": loss_a, "b": loss_b}, scope=r"^trunk\.", outside=outside,
                              allocation={"a": 0.4, "b": 0.4}, lr=0.01, progress=False, sharding=sharding)
         result = trainer.fit({"a": loader, "b": loader}, epochs=2)
-        return {**{f"{t}.mask": result.masks[t] for t in result.tasks}, **result.materials}
+        result.save(tmp_path / sharding)
+        return {**{f"{t}.mask": dict(result.masks[t]) for t in result.tasks},
+                **{t: dict(m) for t, m in result.materials.items()}}
 
     reference = run("none")
     dist.init_process_group("gloo", store=dist.FileStore(str(tmp_path / "store"), 1), rank=0, world_size=1)
@@ -142,3 +187,11 @@ def test_fsdp_world_of_one_equals_unsharded(tmp_path: Path, outside: str) -> Non
             assert torch.allclose(sharded[key][name].double(), value.double(), rtol=0, atol=TOLERANCE), (key, name)
             if key.endswith(".mask"):
                 assert torch.equal(sharded[key][name], value), (key, name)
+    for name in ("base.safetensors", "a.mask.safetensors", "b.mask.safetensors", "log.jsonl"):
+        assert (tmp_path / "fsdp" / name).read_bytes() == (tmp_path / "none" / name).read_bytes(), name
+    for task in ("a", "b"):
+        with open_checkpoint(tmp_path / "fsdp" / f"{task}.safetensors") as got, \
+                open_checkpoint(tmp_path / "none" / f"{task}.safetensors") as want:
+            assert got.keys() == want.keys() and got.metadata() == want.metadata()
+            for name in want.keys():
+                assert torch.allclose(got.get_tensor(name), want.get_tensor(name), rtol=0, atol=TOLERANCE)

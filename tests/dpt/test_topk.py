@@ -47,11 +47,17 @@ def test_hinted_and_radix_paths_equal_select_topk(data: st.DataObject) -> None:
     limits: dict[str, int] = {}
     if data.draw(st.booleans(), label="prune"):  # tiny limits: the gather prunes as it goes
         limits = {"gather_factor": 1, "gather_min": data.draw(st.integers(0, 6))}
-    allocator = TopKAllocator(list(SHAPES), SHAPES, dict.fromkeys(SHAPES, torch.float32), **limits)
-    allocator.hints["s"] = data.draw(st.sampled_from([0.0, 1e-4, 0.2, 0.3, 1.0, 2.5, 100.0]))
-    alloc = allocator.select(grads, count, pool, "s")
-    assert _got(dict(alloc.index)) == _expected(grads, count, eligible)
-    assert alloc.count == count
+    hint = data.draw(st.sampled_from([0.0, 1e-4, 0.2, 0.3, 1.0, 2.5, 100.0]))
+    answers = []
+    for few_syncs in (False, True):  # the CPU path and the device path (two host syncs), forced on the CPU
+        allocator = TopKAllocator(list(SHAPES), SHAPES, dict.fromkeys(SHAPES, torch.float32), **limits,
+                                  few_syncs=few_syncs)
+        allocator.hints["s"] = hint
+        alloc = allocator.select(grads, count, pool, "s")
+        assert _got(dict(alloc.index)) == _expected(grads, count, eligible), few_syncs
+        assert alloc.count == count
+        answers.append((alloc.threshold, alloc.gathered, allocator.hints["s"]))
+    assert answers[0] == answers[1]  # the same threshold, path and next hint (a saved state's hints)
 
 
 def test_gathered_path_is_used_when_the_hint_is_good() -> None:

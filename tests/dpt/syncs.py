@@ -1,0 +1,44 @@
+"""Count the operations that make the host wait for a device (a "sync"), on any device, CPU included.
+
+On cuda these block until the stream has caught up: reading a value (``item``, ``tolist``, ``int``,
+``float``, ``bool``), copying to the host, and every operation whose output size depends on the data
+(``nonzero``, boolean indexing, ``masked_select``, ``unique``, ``bincount``). Counting them under a
+``TorchFunctionMode`` on the CPU tells how many a code path would make on a GPU.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from typing import Any
+
+import torch
+from torch.overrides import TorchFunctionMode
+
+READS = {"item", "tolist", "__int__", "__float__", "__bool__", "__index__", "numpy", "cpu"}
+DATA_SIZED = {"nonzero", "masked_select", "unique", "bincount", "repeat_interleave"}
+
+
+class HostSyncs(TorchFunctionMode):
+    """``with HostSyncs() as s: ...``; then ``s.count`` and ``s.calls`` (a Counter by name)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.calls: Counter[str] = Counter()
+
+    @property
+    def count(self) -> int:
+        return sum(self.calls.values())
+
+    def __torch_function__(self, func: Any, types: Any, args: Any = (), kwargs: Any = None) -> Any:
+        name = getattr(func, "__name__", "")
+        if name in READS or name in DATA_SIZED or (name in ("__getitem__", "__setitem__") and _bool_index(args)):
+            self.calls[name] += 1
+        elif name == "to" and any(str(a) == "cpu" for a in (*args[1:], *(kwargs or {}).values())):
+            self.calls["to(cpu)"] += 1
+        return func(*args, **(kwargs or {}))
+
+
+def _bool_index(args: Any) -> bool:
+    index = args[1] if len(args) > 1 else None
+    items = index if isinstance(index, tuple) else (index,)
+    return any(isinstance(i, torch.Tensor) and i.dtype == torch.bool for i in items)
