@@ -63,6 +63,8 @@ def parse_args() -> argparse.Namespace:
                    help="also run Table 2 on the sweep fold with F times the fine-tune and DPT epochs")
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--jobs", type=int, default=1,
+                   help="worker processes for the stages that need only the pretrained model (same results)")
     p.add_argument("--out", type=Path, default=ROOT / "results")
     p.add_argument("--work", type=Path, default=ROOT / "_work" / "reproduce")
     p.add_argument("--name", default="eth_ucy", help="stem of the output files")
@@ -107,14 +109,14 @@ def cached_json(path: Path, key: dict[str, Any], compute: Any) -> Any:
     return value
 
 
-def main_study(ws: Workspace, seeds: int) -> list[StudyResult]:
+def main_study(ws: Workspace, seeds: int, jobs: int = 1) -> list[StudyResult]:
     base = pretrain_base(ws, ws.work / "pretrained.safetensors")
     runs = []
     for seed in range(seeds):
         seeded = Workspace(ws.cfg.with_changes(seed=seed), ws.spec, ws.work, ws.reporter, ws.device, ws.cache_dir)
         key = {"cfg": seeded.cfg.to_dict(), "spec": ws.spec.to_dict()}
         raw = cached_json(ws.work / f"seed{seed}" / "result.json", key,
-                          lambda s=seeded: run_study(s, base).to_json())
+                          lambda s=seeded: run_study(s, base, jobs=jobs).to_json())
         run = StudyResult.from_json(raw)
         extra = cached_json(ws.work / f"seed{seed}" / "high_k.json", {**key, "k": HIGH_K},
                             lambda s=seeded: high_k_rows(s, base))
@@ -466,7 +468,7 @@ def main() -> None:
         ws = workspace(cfg, fold, args, reporter)
         reporter.line(f"== fold {fold}: {ws.spec.describe()}, {len(ws.splits()['train']):,} train / "
                       f"{len(ws.splits()['val']):,} val / {len(ws.test_samples()):,} test samples")
-        doc["runs"][fold] = [r.to_json() for r in main_study(ws, args.seeds)]
+        doc["runs"][fold] = [r.to_json() for r in main_study(ws, args.seeds, args.jobs)]
         doc["alignment"][fold] = cached_json(ws.work / "alignment.json",
                                              {"seeds": args.seeds, "spec": ws.spec.to_dict()},
                                              lambda w=ws: alignment(w, args.seeds))

@@ -1,4 +1,5 @@
-"""Candidate presets, in the order written down (13:15 UTC, before any run)."""
+"""Candidate presets, in the order written down (c1-c3: 13:15 UTC, before any run; c4, c5: 16:24 UTC,
+addendum 2 of the selection rule, before any run of theirs)."""
 
 CANDIDATES = {
     "c1": dict(robot_policy="ttc", robot_speed=0.8, yield_fraction=0.6, robot_repulsion=4.0,
@@ -9,3 +10,6 @@ CANDIDATES = {
     "c3": dict(robot_policy="ttc", robot_speed=1.0, robot_max_accel=1.0, yield_fraction=0.5, robot_repulsion=4.0,
                robot_repulsion_range=0.6, robot_fov_weight=0.1, noise=0.2),
 }
+# addendum 2: c2 with a slowly accelerating robot (a speed profile visible in its history) / a finer steering fan
+CANDIDATES["c4"] = {**CANDIDATES["c2"], "robot_max_accel": 0.25}
+CANDIDATES["c5"] = {**CANDIDATES["c2"], "robot_headings": 32}

@@ -24,12 +24,14 @@ name = sys.argv[1]
 mode = sys.argv[2] if len(sys.argv) > 2 else "quick"
 lrs = [float(x) for x in sys.argv[3:]] or [1e-3, 3e-4]
 pre_epochs = int(os.environ.get("PRE_EPOCHS", "4"))
+batch = int(os.environ.get("BATCH", "64"))  # addendum 3: every stage's batch size
 if name in CANDIDATES:
     simulator.PRESETS[name] = simulator.CrowdSimConfig(**CANDIDATES[name])
-root = Path(f"{OUT}/sel/{name}-{mode}" + (f"-pre{pre_epochs}" if pre_epochs != 4 else ""))
+root = Path(f"{OUT}/sel/{name}-{mode}" + (f"-pre{pre_epochs}" if pre_epochs != 4 else "")
+            + (f"-bs{batch}" if batch != 64 else ""))
 for lr in lrs:
     cfg = StudyConfig.for_mode(mode, sim=name, finetune_lr=lr, dpt_lr=lr, finetune_epochs=3, finetune_patience=2,
-                               pretrain_epochs=pre_epochs)
+                               pretrain_epochs=pre_epochs, batch_size=batch)
     ws = Workspace(cfg, make_spec(cfg), root, Reporter(enabled=True), cache_dir=root / "cache")
     t = time.time()
     base = pretrain_base(ws, root / "pretrained.safetensors")
@@ -42,7 +44,7 @@ for lr in lrs:
     g_plan = 1 - rows["plan"].plan_ade / rows["pretrained"].plan_ade
     g_pred = 1 - rows["pred"].pred_ade / rows["pretrained"].pred_ade
     interf = rows["TA"].plan_ade > rows["plan"].plan_ade and rows["TA"].pred_ade > rows["pred"].pred_ade
-    out = {"name": name, "mode": mode, "lr": lr, "pretrain_epochs": pre_epochs, "seconds": time.time() - t, "g_plan": g_plan, "g_pred": g_pred,
+    out = {"name": name, "mode": mode, "lr": lr, "pretrain_epochs": pre_epochs, "batch_size": batch, "seconds": time.time() - t, "g_plan": g_plan, "g_pred": g_pred,
            "interference": interf, "encoder_cos": encoder_cosine(mats), "kept": dict(ws.notes),
            "val": {k: {"plan_ade": v.plan_ade, "pred_ade": v.pred_ade} for k, v in rows.items()}}
     print(json.dumps(out), flush=True)

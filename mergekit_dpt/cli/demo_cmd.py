@@ -28,10 +28,13 @@ OUTPUT_FILES = ("results.json", "table.md", "tradeoff.png", "overlap.png", "grou
 @click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True)
 @click.option("--threads", type=click.IntRange(min=0), default=1, show_default=True,
               help="CPU threads for torch (0: torch's default); 1 is fastest for these small models.")
+@click.option("--jobs", type=click.IntRange(min=1), default=None,
+              help="Worker processes for the stages that only need the pretrained model (fine-tunes, DPT, "
+                   "PCGrad, CAGrad); the results do not depend on it.  [default: 2 where there are 2 cores]")
 @click.option("--json", "as_json", is_flag=True, help="Print every number as JSON instead of the table.")
 @click.option("--quiet", is_flag=True, help="No progress on stderr.")
-def demo(quick: bool, out: Path, work: Path | None, seed: int, device: str, threads: int, as_json: bool,
-         quiet: bool) -> None:
+def demo(quick: bool, out: Path, work: Path | None, seed: int, device: str, threads: int, jobs: int | None,
+         as_json: bool, quiet: bool) -> None:
     """Pretrain, fine-tune, DPT, merge (TA, TIES, SM with and without DPT; JR; Ensemble; PCGrad, CAGrad),
     evaluate and analyse skill conflicts on the simulator; print a table like the paper's, draw
     tradeoff.png and say in three sentences what the run showed.
@@ -39,13 +42,15 @@ def demo(quick: bool, out: Path, work: Path | None, seed: int, device: str, thre
     The simulator's "robot" preset: the robot has a controller of its own and people give it way.
     Fine-tunes and DPT materials keep their best validation epoch (or the pretrained weights). The sizes
     are StudyConfig's "default" and "quick" modes (mergekit_dpt.study.config); benchmarks/reproduce.py
-    runs the same study on ETH/UCY.
+    runs the same study on ETH/UCY. With --jobs 2 the fine-tunes, DPT, PCGrad and CAGrad run in two
+    worker processes; every stage seeds itself, so the numbers are those of --jobs 1.
     """
     import torch
 
     from mergekit_dpt.io.owned_files import check_owned
     from mergekit_dpt.motion.pipeline import check_device
     from mergekit_dpt.study import Reporter, StudyConfig
+    from mergekit_dpt.study.parallel import default_jobs
 
     for name in OUTPUT_FILES:  # refused now, not after minutes of training
         check_owned(out / name)
@@ -57,7 +62,7 @@ def demo(quick: bool, out: Path, work: Path | None, seed: int, device: str, thre
                   f"pretraining: {cfg.describe_game()}")
     with tempfile.TemporaryDirectory(prefix="dptmerge-demo-") as tmp:
         root = work or Path(tmp)
-        result = _run(cfg, root, reporter, check_device(device))
+        result = _run(cfg, root, reporter, check_device(device), jobs or default_jobs())
     out.mkdir(parents=True, exist_ok=True)
     notes = _write_outputs(result, out)
     if as_json:
@@ -69,11 +74,11 @@ def demo(quick: bool, out: Path, work: Path | None, seed: int, device: str, thre
     reporter.line(f"done in {reporter.elapsed():.0f} s; wrote {out}/")
 
 
-def _run(cfg: Any, root: Path, reporter: Any, device: str) -> Any:
+def _run(cfg: Any, root: Path, reporter: Any, device: str, jobs: int) -> Any:
     from mergekit_dpt.study import Workspace, make_spec, run_study
 
     ws = Workspace(cfg, make_spec(cfg), root, reporter, device=device, cache_dir=root / "cache")
-    return run_study(ws)
+    return run_study(ws, jobs=jobs)
 
 
 def _write_outputs(result: Any, out: Path) -> list[str]:

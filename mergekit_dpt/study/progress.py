@@ -6,7 +6,8 @@
         stage.summary = "val plan ADE 0.31"
     # -> "[  12.3 s] pretrain: val plan ADE 0.31"
 
-``Reporter(enabled=False)`` is silent (tests, ``--quiet``). ``TickingLoader`` wraps a batch loader so
+``Reporter(enabled=False)`` is silent (tests, ``--quiet``); ``bars=False`` prints the lines only (worker
+processes, whose bars would garble each other's). ``TickingLoader`` wraps a batch loader so
 a training loop without hooks (``mtl_train``, ``joint_reasoning``) still moves a bar.
 """
 
@@ -40,8 +41,8 @@ class StageHandle:
 class Reporter:
     """Stage bars and summaries on stderr; records every stage's wall time in ``timings``."""
 
-    def __init__(self, enabled: bool = True, console: Console | None = None) -> None:
-        self.enabled = enabled
+    def __init__(self, enabled: bool = True, console: Console | None = None, bars: bool = True) -> None:
+        self.enabled, self.bars = enabled, bars
         self.console = console or Console(stderr=True)
         self.timings: dict[str, float] = {}
         self.start = time.perf_counter()
@@ -49,7 +50,7 @@ class Reporter:
     @contextlib.contextmanager
     def stage(self, name: str, total: int | None = None, bar: bool = True) -> Iterator[StageHandle]:
         start = time.perf_counter()
-        if not self.enabled or not bar:
+        if not self.enabled or not bar or not self.bars:
             handle = StageHandle(None, None)
             if self.enabled:
                 self.console.print(f"[dim]-> {name} ...[/dim]")

@@ -25,8 +25,9 @@ from mergekit_dpt.study.merging import (
     merge_settings,
     merged,
 )
+from mergekit_dpt.study.parallel import Trained, train_independent
 from mergekit_dpt.study.results import MethodResult, StudyResult, machine_info
-from mergekit_dpt.study.stages import Workspace, finetune_task, joint_reason, joint_train, pretrain_base, run_dpt
+from mergekit_dpt.study.stages import Workspace, joint_reason, joint_train, pretrain_base
 
 ORDER = (
     "Constant velocity", "Pretrained (joint)", "Plan fine-tune", "Pred fine-tune", "DPT plan material",
@@ -40,25 +41,26 @@ TABLE2 = ("Plan fine-tune", "DPT plan material", "Pred fine-tune", "DPT pred mat
           "DPT + TA", "TIES", "DPT + TIES", "Sparse Merging", "DPT + SM")
 
 
-def run_study(ws: Workspace, base: Path | None = None, *, baselines: bool = True) -> StudyResult:
+def run_study(ws: Workspace, base: Path | None = None, *, baselines: bool = True, jobs: int = 1) -> StudyResult:
     """The whole pipeline for ``ws.cfg`` (``base``: a shared pretrained model, else pretrained here).
 
     ``baselines=False`` skips Joint Reasoning and PCGrad / CAGrad (the capacity study needs Table 2 only).
+    ``jobs`` > 1: the stages that only need the pretrained model run in that many worker processes
+    (:mod:`.parallel`; the same results, less wall time on several cores).
     """
     start = time.perf_counter()
     cfg = ws.cfg
     base = base or pretrain_base(ws, ws.work / "pretrained.safetensors")
     seed_dir = ws.work / f"seed{cfg.seed}"
-    plain = Materials(base, finetune_task(ws, base, "plan", seed_dir / "plan.safetensors"),
-                      finetune_task(ws, base, "pred", seed_dir / "pred.safetensors"), False)
-    summary = run_dpt(ws, base, seed_dir / "dpt")
+    trained = train_independent(ws, base, jobs=jobs, baselines=baselines)
+    plain, summary = Materials(base, trained.plan, trained.pred, False), trained.dpt
     dpt = Materials.from_dpt(seed_dir / "dpt")
     ev = Evaluator(base, lambda m: _metrics(ws, m), ws.device)
     methods = reference_rows(ws, ev, plain, dpt)
     rows, sm_state = merge_rows(ws, ev, plain, dpt)
     methods += rows
     if baselines:
-        methods += joint_rows(ws, ev, base, sm_state)
+        methods += joint_rows(ws, ev, base, sm_state, trained)
     overlap = analysis_stage(ws, plain, dpt)
     rank = {n: i for i, n in enumerate(ORDER)}
     methods.sort(key=lambda m: rank.get(m.name, len(rank)))
@@ -70,8 +72,9 @@ def run_study(ws: Workspace, base: Path | None = None, *, baselines: bool = True
                        wall_seconds=time.perf_counter() - start, machine=machine_info(), extras=extras)
 
 
-def joint_rows(ws: Workspace, ev: Evaluator, base: Path, sm_state: Any) -> list[MethodResult]:
-    """DPT + SM + JR (only the coordinates the sparse merge left alone train), PCGrad and CAGrad."""
+def joint_rows(ws: Workspace, ev: Evaluator, base: Path, sm_state: Any, trained: Trained) -> list[MethodResult]:
+    """DPT + SM + JR (only the coordinates the sparse merge left alone train), PCGrad and CAGrad (trained
+    here unless the worker processes already did)."""
     cfg = ws.cfg
     masks = changed_coordinates(ev.base_state, sm_state)
     jr = joint_reason(ws, ev.model(sm_state), masks)
@@ -79,7 +82,7 @@ def joint_rows(ws: Workspace, ev: Evaluator, base: Path, sm_state: Any) -> list[
     rows = [MethodResult("DPT + SM + JR", "method", True, _metrics(ws, jr),
                          {"epochs": cfg.jr_epochs, "lr": cfg.jr_lr, "kept": kept})]
     for name, method in (("PCGrad", "pcgrad"), ("CAGrad", "cagrad")):
-        model = joint_train(ws, base, method)
+        model = trained.joint[method] if method in trained.joint else joint_train(ws, base, method)
         rows.append(MethodResult(name, "method", False, _metrics(ws, model),
                                  {"epochs": cfg.mtl_epochs, "lr": cfg.finetune_lr}))
     return rows

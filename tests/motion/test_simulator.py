@@ -118,3 +118,64 @@ def test_social_preset_is_the_default_config_and_presets_check_names() -> None:
         sim_preset("nope")
     with pytest.raises(ParameterError, match="robot_policy"):
         CrowdSimConfig(robot_policy="teleport")
+
+
+def test_time_to_collision_by_hand() -> None:
+    from mergekit_dpt.motion.data.robot import time_to_collision
+
+    # a person 5 m ahead, closing at 1 m/s, discs touching at 1 m: 4 s; receding: never; overlapping
+    # and approaching: now; passing 2 m to the side (never within 1 m): never
+    rel_pos = np.array([[[[5.0, 0.0], [5.0, 0.0], [0.5, 0.0], [5.0, 2.0]]]])  # (E=1, 1, M=4, 2)
+    rel_vel = np.array([[[[1.0, 0.0], [-1.0, 0.0], [1.0, 0.0], [1.0, 0.0]]]])  # (E, K=1, M, 2)
+    ttc = time_to_collision(rel_pos, rel_vel, 1.0)
+    assert ttc.shape == (1, 1, 4)
+    assert ttc[0, 0, 0] == pytest.approx(4.0) and ttc[0, 0, 2] == 0.0
+    assert np.isinf(ttc[0, 0, 1]) and np.isinf(ttc[0, 0, 3])
+    # oblique: from (3, 4) closing along -x... solve |(3 - t, 4)| = 4.5 by hand: t = 3 - sqrt(4.25)
+    ttc = time_to_collision(np.array([[[[3.0, 4.0]]]]), np.array([[[[1.0, 0.0]]]]), 4.5)
+    assert ttc[0, 0, 0] == pytest.approx(3 - np.sqrt(4.5**2 - 16))
+
+
+def _acceleration_by_loop(cfg: CrowdSimConfig, pos: np.ndarray, vel: np.ndarray, goal: np.ndarray) -> np.ndarray:
+    """The controller written out per episode, candidate and person (the reference for the vectorised one)."""
+    out = np.zeros((len(pos), 2))
+    r = 2 * cfg.agent_radius + cfg.robot_clearance
+    for e in range(len(pos)):
+        to_goal = goal[e] - pos[e, 0]
+        d = float(np.hypot(*to_goal))
+        unit = to_goal / max(d, 1e-6)
+        v_pref = min(cfg.robot_speed, np.sqrt(2 * cfg.robot_max_accel * d))
+        best, best_cost = np.zeros(2), np.inf
+        angles = np.linspace(-np.radians(cfg.robot_max_turn), np.radians(cfg.robot_max_turn), cfg.robot_headings)
+        cands = [f * v_pref * np.array([np.cos(a) * unit[0] - np.sin(a) * unit[1],
+                                        np.sin(a) * unit[0] + np.cos(a) * unit[1]])
+                 for f in (1.0, 2 / 3, 1 / 3) for a in angles] + [np.zeros(2)]
+        for c in cands:
+            danger = 0.0
+            for j in range(1, pos.shape[1]):
+                p, v = pos[e, j] - pos[e, 0], c - vel[e, j]
+                a, b, cc = v @ v, p @ v, p @ p - r * r
+                disc = b * b - a * cc
+                t = 0.0 if cc <= 0 and b > 0 else np.inf if cc <= 0 or disc <= 0 or b <= 0 else \
+                    (b - np.sqrt(disc)) / max(a, 1e-12)
+                danger = max(danger, min(max((cfg.robot_horizon - t) / cfg.robot_horizon, 0.0), 1.0))
+            cost = np.sum((c - v_pref * unit) ** 2) / cfg.robot_speed**2 + cfg.robot_ttc_weight * danger**2
+            if cost < best_cost:
+                best, best_cost = c, cost
+        acc = (best - vel[e, 0]) / cfg.robot_relax
+        n = float(np.hypot(*acc))
+        out[e] = acc * cfg.robot_max_accel / n if n > cfg.robot_max_accel else acc
+    return out
+
+
+def test_vectorised_controller_equals_the_loop_reference() -> None:
+    from mergekit_dpt.motion.data.robot import robot_acceleration
+
+    cfg = sim_preset("robot")
+    rng = np.random.default_rng(5)
+    pos = rng.uniform(-3, 3, (12, 7, 2))  # crowded: most candidates see a person inside the horizon
+    vel = rng.normal(0, 0.8, (12, 7, 2))
+    goal = rng.uniform(-8, 8, (12, 2))
+    got = robot_acceleration(cfg, pos, vel, goal)
+    np.testing.assert_allclose(got, _acceleration_by_loop(cfg, pos, vel, goal), rtol=1e-9, atol=1e-12)
+    assert np.abs(got).max() > 0.1  # the state was not trivial

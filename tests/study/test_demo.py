@@ -27,7 +27,7 @@ def keep_threads() -> Iterator[None]:
 def test_help_lists_the_options() -> None:
     result = CliRunner().invoke(main, ["demo", "-h"], catch_exceptions=False)
     assert result.exit_code == 0
-    assert all(o in result.output for o in ("--quick", "--out", "--work", "--json", "--device", "--threads"))
+    assert all(o in result.output for o in ("--quick", "--out", "--work", "--json", "--device", "--threads", "--jobs"))
     assert "demo" in CliRunner().invoke(main, ["--help"]).output
 
 

@@ -35,9 +35,15 @@ def time_to_collision(rel_pos: np.ndarray, rel_vel: np.ndarray, radius: float) -
     ``rel_pos`` (E, 1, M, 2): the others relative to the robot; ``rel_vel`` (E, K, M, 2): the robot's
     candidate velocity relative to theirs. Already overlapping and approaching: 0; receding: inf.
     """
-    a = np.einsum("ekmc,ekmc->ekm", rel_vel, rel_vel)
-    b = np.einsum("ekmc,ekmc->ekm", rel_pos, rel_vel)  # > 0: approaching
-    c = np.einsum("ekmc,ekmc->ekm", rel_pos, rel_pos) - radius**2
+    return _ttc(rel_pos[..., 0], rel_pos[..., 1], rel_vel[..., 0], rel_vel[..., 1], radius)
+
+
+def _ttc(px: np.ndarray, py: np.ndarray, vx: np.ndarray, vy: np.ndarray, radius: float) -> np.ndarray:
+    """:func:`time_to_collision` on separate x / y components (contiguous arrays, no einsum: the
+    controller runs at every substep, and this is most of its cost)."""
+    a = vx * vx + vy * vy
+    b = px * vx + py * vy  # > 0: approaching
+    c = px * px + py * py - radius**2
     disc = b * b - a * c
     with np.errstate(invalid="ignore", divide="ignore"):
         t = (b - np.sqrt(np.maximum(disc, 0.0))) / np.maximum(a, 1e-12)
@@ -59,8 +65,9 @@ def robot_acceleration(cfg: Any, pos: np.ndarray, vel: np.ndarray, goal: np.ndar
     pref_speed = np.minimum(cfg.robot_speed, np.sqrt(2 * cfg.robot_max_accel * np.maximum(dist, 0.0)))
     cand = candidate_velocities(e, pref_speed, cfg.robot_headings, np.radians(cfg.robot_max_turn))  # (E, K, 2)
     rel_pos = (pos[:, 1:] - p0[:, None])[:, None]  # (E, 1, M-1, 2)
-    rel_vel = cand[:, :, None] - vel[:, None, 1:]  # (E, K, M-1, 2)
-    ttc = time_to_collision(rel_pos, rel_vel, 2 * cfg.agent_radius + cfg.robot_clearance)  # (E, K, M-1)
+    vx = cand[:, :, None, 0] - vel[:, None, 1:, 0]  # (E, K, M-1): the candidates relative to each person
+    vy = cand[:, :, None, 1] - vel[:, None, 1:, 1]
+    ttc = _ttc(rel_pos[..., 0], rel_pos[..., 1], vx, vy, 2 * cfg.agent_radius + cfg.robot_clearance)  # (E, K, M-1)
     if present is not None:
         ttc = np.where(present[:, None, 1:], ttc, np.inf)
     tau = cfg.robot_horizon
