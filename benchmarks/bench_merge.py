@@ -1,244 +1,237 @@
-"""Merge benchmark: dptmerge vs an I/O floor and mergekit 0.1.5, side by side in one run.
+"""Merge benchmark: dptmerge against the I/O floor, mergekit 0.1.5 and FusionBench 0.2.33, in one run.
 
-Builds a Llama-style checkpoint with transformers (``LlamaForCausalLM``, ``save_pretrained``,
-safetensors; about 200M float32 parameters at the default size) and two fine-tunes made of seeded
-perturbations of it, warms the page cache, then runs every contestant as a subprocess under
-``/usr/bin/time -v`` (wall time, peak RSS):
+For each model size (``--sizes``; default the 220M Llama and a 1.1B one, built into ``--work``, never
+committed) this runs, as subprocesses, in interleaved rounds (``--rounds``; the minimum of each is
+reported, with each child's peak RSS from ``wait4``):
 
-* ``io_floor``: read the three inputs tensor by tensor and write one output (the floor any merge pays);
-* ``ties``: ``dptmerge merge --method ties --k 20 -p scope=tensor`` (per-tensor density 0.2);
-* ``sparse``: ``dptmerge merge --method sparse --k 1`` (global scope, exact selection);
-* ``ties_yaml``: ``dptmerge merge --recipe ties.yml`` (the mergekit YAML, mergekit's semantics);
-* ``mergekit``: ``mergekit-yaml ties.yml`` with mergekit 0.1.5 from a separate venv.
+* ``floor``: ``bench_floor.py``, torch-free: every input read whole, the output written, fsync;
+* ``import_torch``: ``python -c "import torch"``; ``help``: ``dptmerge merge --help``;
+  ``start``: ``dptmerge merge`` of a one-tensor checkpoint (startup and nothing else);
+* single-pass methods: ``linear``, ``task_arithmetic``, the mergekit YAML TIES and DARE-TIES
+  (``--recipe``), ``breadcrumbs``, ``della``, ``tswitch``;
+* model-wide statistics: ``sparse --k 1``, global TIES K = 20 (``ties``), ``localize_stitch``,
+  ``consensus``;
+* peers, each in its own venv: ``mergekit-yaml`` on the TIES, DARE-TIES and task-arithmetic YAMLs and
+  ``python -c "import mergekit.merge"`` (its import alone); FusionBench's TIES functions
+  (``bench_fusionbench.py``: global K = 20, disjoint mean, scaling 1, i.e. our ``ties`` defaults).
 
-Then compares ``ties_yaml`` with mergekit's output tensor by tensor. transformers is needed only here
-(``pip install transformers``); mergekit lives in its own venv (``--mergekit-venv``)::
+A peer runs on a size only if its peak RSS, scaled from the smallest size it ran on, fits in
+``--peer-memory-gib`` and in the memory available now; otherwise it is recorded as not run, with the
+estimate. Outputs are compared entry by entry with ours (max abs difference, entries beyond 1e-6).
+Prints one markdown table per size (ratios to the floor and to the peers) and writes ``--json``::
 
-    python benchmarks/bench_merge.py                          # full size (~200M parameters)
-    python benchmarks/bench_merge.py --layers 2 --vocab 4000  # a quick small run
+    python benchmarks/bench_merge.py --work /tmp/bench --json /tmp/bench/merge.json
+    python benchmarks/bench_merge.py --sizes tiny --rounds 1 --work /tmp/bench-tiny   # the harness, quickly
+
+The children run with bytecode caching on, as an installed package has it (``PYTHONDONTWRITEBYTECODE``
+is dropped for them); each startup command runs once untimed first, so the caches exist.
 """
 
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import os
-import platform
-import re
 import shutil
 import subprocess
 import sys
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
+from _bench_models import SIZES, build_models, compare, write_recipes  # noqa: E402
+from _bench_report import machine_info, markdown  # noqa: E402
 from _measure import add_llama_arguments  # noqa: E402
 
-TIME_RE = {"wall": re.compile(r"Elapsed \(wall clock\) time.*: (.+)"),
-           "rss_kb": re.compile(r"Maximum resident set size \(kbytes\): (\d+)")}
+SINGLE = ["linear", "task_arithmetic", "ties_yaml", "dare_yaml", "breadcrumbs", "della", "tswitch"]
+MODEL_WIDE = ["sparse", "ties", "localize_stitch", "consensus"]
+PEERS = ["mergekit_ta", "mergekit_ties", "mergekit_dare", "fusionbench_ties"]
+SEQUENTIAL = ["linear", "ties_yaml", "sparse"]  # also run with MERGEKIT_DPT_PIPELINE=0 (name_seq)
+STARTUP = ["import_torch", "mergekit_import", "help", "start"]
+PAIRS = {"task_arithmetic": "mergekit_ta", "ties_yaml": "mergekit_ties", "dare_yaml": "mergekit_dare",
+         "ties": "fusionbench_ties"}  # ours -> its peer with the same semantics
+RANDOM = {"dare_yaml"}  # mergekit draws DARE's drops unseeded: outputs are not compared
+
+
+@dataclass
+class Contestant:
+    name: str
+    cmd: list[str]
+    output: Path | None = None  # removed before each run
+    family: str = ""  # "floor" | "startup" | "single" | "model_wide" | "sequential" | "peer"
+    runs: list[dict[str, Any]] = field(default_factory=list)
+    env: dict[str, str] = field(default_factory=dict)  # on top of the children's environment
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_llama_arguments(ap)
-    ap.add_argument("--workdir", type=Path, default=HERE / "_work")
-    ap.add_argument("--mergekit-venv", type=Path, default=Path("/work/venv-mergekit"))
-    ap.add_argument("--skip-mergekit", action="store_true")
-    ap.add_argument("--only", default="", help="comma-separated contestants to run (default: all)")
-    ap.add_argument("--repeat", type=int, default=1, help="runs per contestant (the fastest is reported)")
+    add_llama_arguments(ap)  # the "custom" size
+    ap.add_argument("--sizes", default="220m,1.1b", help=f"comma-separated: {', '.join(SIZES)}, custom")
+    ap.add_argument("--work", "--workdir", dest="work", type=Path, default=Path("/tmp/bench_merge"))
+    ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds (the minimum is reported)")
+    ap.add_argument("--only", default="", help="comma-separated contestants (default: all)")
+    ap.add_argument("--skip", default="", help="comma-separated contestants to leave out")
+    ap.add_argument("--mergekit-venv", type=Path, default=Path("/tmp/mk-venv"))
+    ap.add_argument("--fusionbench-venv", type=Path, default=Path("/tmp/fb-venv"))
+    ap.add_argument("--peer-memory-gib", type=float, default=24.0)
     ap.add_argument("--json", type=Path, help="write the results as JSON here")
-    ap.add_argument("--io-floor", nargs=4, metavar=("BASE", "FT1", "FT2", "OUT"), help=argparse.SUPPRESS)
     return ap.parse_args(argv)
 
 
-def build_models(args: argparse.Namespace) -> tuple[Path, Path, Path]:
-    """base/, ft1/, ft2/ under the workdir (reused when the size matches)."""
-    import torch
-    from safetensors.torch import load_file, save_file
-    from transformers import LlamaConfig, LlamaForCausalLM
-
-    tag = f"h{args.hidden}_l{args.layers}_i{args.intermediate}_v{args.vocab}"
-    root = args.workdir / tag
-    base, ft1, ft2 = root / "base", root / "ft1", root / "ft2"
-    if (ft2 / "model.safetensors").is_file():
-        return base, ft1, ft2
-    config = LlamaConfig(hidden_size=args.hidden, num_hidden_layers=args.layers, intermediate_size=args.intermediate,
-                         vocab_size=args.vocab, num_attention_heads=args.heads, num_key_value_heads=args.heads,
-                         tie_word_embeddings=False)
-    torch.manual_seed(0)
-    LlamaForCausalLM(config).save_pretrained(base, safe_serialization=True)
-    weights = load_file(str(base / "model.safetensors"))
-    for seed, target in ((1, ft1), (2, ft2)):
-        shutil.copytree(base, target, dirs_exist_ok=True)
-        gen = torch.Generator().manual_seed(seed)
-        tuned = {k: v + 0.01 * v.float().std().clamp(min=1e-3) * torch.randn(v.shape, generator=gen)
-                 for k, v in weights.items()}
-        save_file(tuned, str(target / "model.safetensors"), metadata={"format": "pt"})
-    return base, ft1, ft2
-
-
-def io_floor(base: str, ft1: str, ft2: str, out: str) -> None:
-    """Read every tensor of the three inputs into reused buffers; write the base's tensors to ``out``."""
-    import torch
-
-    from mergekit_dpt.io import CheckpointWriter, open_checkpoint
-
-    readers = [open_checkpoint(p) for p in (base, ft1, ft2)]
-    specs = [readers[0].info(k) for k in readers[0].keys()]
-    buffers: dict[tuple[int, torch.dtype], torch.Tensor] = {}
-    with CheckpointWriter(out, specs) as writer:
-        for spec in specs:
-            values = None
-            for i, reader in enumerate(readers):
-                buf = buffers.get((i, spec.dtype))
-                if buf is None or buf.numel() < spec.numel:
-                    buf = buffers[(i, spec.dtype)] = torch.empty(spec.numel, dtype=spec.dtype)
-                got = reader.get_tensor(spec.name, out=buf)
-                values = got if i == 0 else values
-            writer.write(spec.name, values)  # type: ignore[arg-type]
-
-
-def write_yaml(path: Path, base: Path, ft1: Path, ft2: Path) -> None:
-    path.write_text(
-        "merge_method: ties\n"
-        f"base_model: {base}\n"
-        "models:\n"
-        f"  - model: {ft1}\n    parameters: {{weight: 1.0, density: 0.2}}\n"
-        f"  - model: {ft2}\n    parameters: {{weight: 1.0, density: 0.2}}\n"
-        "parameters:\n  normalize: true\n"
-        "dtype: float32\n"
-    )
-
-
-def timed(cmd: list[str], log: Path) -> dict[str, Any]:
-    """Run ``cmd`` under /usr/bin/time -v; wall seconds and peak RSS (MiB)."""
-    start = time.perf_counter()
-    proc = subprocess.run(["/usr/bin/time", "-v", *cmd], capture_output=True, text=True)
-    wall = time.perf_counter() - start
-    log.write_text(proc.stdout + "\n" + proc.stderr)
-    if proc.returncode != 0:
-        raise SystemExit(f"{cmd[0]} failed (exit {proc.returncode}); see {log}\n{proc.stderr[-3000:]}")
-    rss = TIME_RE["rss_kb"].search(proc.stderr)
-    return {"wall_s": round(wall, 2), "peak_rss_mib": round(int(rss.group(1)) / 1024, 1) if rss else None,
-            "command": " ".join(cmd)}
-
-
-def warm(paths: list[Path]) -> None:
-    for folder in paths:
-        for f in folder.rglob("*.safetensors"):
-            with open(f, "rb") as fh:
-                while fh.read(1 << 24):
-                    pass
-
-
-def contestants(args: argparse.Namespace, base: Path, ft1: Path, ft2: Path, out: Path) -> dict[str, list[str]]:
+def contestants(args: argparse.Namespace, root: Path, out: Path, tiny: Path) -> list[Contestant]:
     py = sys.executable
-    dpt = [py, "-m", "mergekit_dpt.cli", "merge", "--quiet"]
+    base, ft1, ft2 = root / "base", root / "ft1", root / "ft2"
+    recipes = write_recipes(out, base, ft1, ft2)
+    dpt = [py, "-m", "mergekit_dpt.cli", "merge", "--quiet", "--overwrite"]
     inputs = ["--base", str(base), str(ft1), str(ft2)]
-    runs = {
-        "io_floor": [py, str(Path(__file__).resolve()), "--io-floor", str(base), str(ft1), str(ft2),
-                     str(out / "floor.safetensors")],
-        "ties": [*dpt, "--method", "ties", "--k", "20", "-p", "scope=tensor", *inputs, "-o", str(out / "ties")],
-        "sparse": [*dpt, "--method", "sparse", "--k", "1", *inputs, "-o", str(out / "sparse")],
-        "ties_yaml": [*dpt, "--recipe", str(out / "ties.yml"), "-o", str(out / "ties_yaml")],
-    }
-    if not args.skip_mergekit:
-        runs["mergekit"] = [str(args.mergekit_venv / "bin" / "mergekit-yaml"), str(out / "ties.yml"),
-                            str(out / "mergekit"), "--no-copy-tokenizer", "--no-write-model-card", "--quiet"]
-    wanted = {w for w in args.only.split(",") if w}
-    return {k: v for k, v in runs.items() if not wanted or k in wanted}
+    ours = {"linear": ["--method", "linear"], "task_arithmetic": ["--method", "task_arithmetic"],
+            "ties_yaml": ["--recipe", str(recipes["ties"])], "dare_yaml": ["--recipe", str(recipes["dare_ties"])],
+            "breadcrumbs": ["--method", "breadcrumbs"], "della": ["--method", "della", "--seed", "1"],
+            "tswitch": ["--method", "tswitch"], "sparse": ["--method", "sparse", "--k", "1"],
+            "ties": ["--method", "ties", "--k", "20"], "localize_stitch": ["--method", "localize_stitch"],
+            "consensus": ["--method", "consensus"]}
+    runs = [Contestant("floor", [py, str(HERE / "bench_floor.py"), str(out / "floor.safetensors"), str(base),
+                                 str(ft1), str(ft2)], out / "floor.safetensors", "floor"),
+            Contestant("import_torch", [py, "-c", "import torch"], family="startup"),
+            Contestant("help", [py, "-m", "mergekit_dpt.cli", "merge", "--help"], family="startup"),
+            Contestant("start", [*dpt, "--method", "ties", "--base", str(tiny / "base"), str(tiny / "ft1"),
+                                 str(tiny / "ft2"), "-o", str(out / "start")], out / "start", "startup")]
+    for name, extra in ours.items():
+        via_recipe = extra[0] == "--recipe"
+        cmd = [*dpt, *extra, "-o", str(out / name)] if via_recipe else [*dpt, *extra, *inputs, "-o", str(out / name)]
+        runs.append(Contestant(name, cmd, out / name, "single" if name in SINGLE else "model_wide"))
+        if name in SEQUENTIAL:  # the same merge with the pipeline off: what the pipeline gains
+            runs.append(Contestant(f"{name}_seq", [*cmd[:-1], str(out / f"{name}_seq")], out / f"{name}_seq",
+                                   "sequential", env={"MERGEKIT_DPT_PIPELINE": "0"}))
+    mk = args.mergekit_venv / "bin"
+    runs.append(Contestant("mergekit_import", [str(mk / "python"), "-c", "import mergekit.merge"], family="startup"))
+    for name, recipe in (("mergekit_ta", "task_arithmetic"), ("mergekit_ties", "ties"), ("mergekit_dare", "dare_ties")):
+        runs.append(Contestant(name, [str(mk / "mergekit-yaml"), str(recipes[recipe]), str(out / name),
+                                      "--no-copy-tokenizer", "--no-write-model-card", "--quiet"], out / name, "peer"))
+    fb = out / "fusionbench_ties.safetensors"
+    files = [str(f / "model.safetensors") for f in (base, ft1, ft2)]
+    runs.append(Contestant("fusionbench_ties", [str(args.fusionbench_venv / "bin" / "python"),
+                                                str(HERE / "bench_fusionbench.py"), str(fb), *files,
+                                                "--k", "20", "--merge-func", "mean"], fb, "peer"))
+    wanted = {w for w in args.only.split(",") if w} or {c.name for c in runs}
+    skip = {w for w in args.skip.split(",") if w}
+    return [c for c in runs if c.name in wanted and c.name not in skip]
 
 
-def compare(ours: Path, theirs: Path, ft: list[Path], base: Path) -> dict[str, Any]:
-    """Max |ours - mergekit|; differences > 1e-6 that are not threshold ties are counted separately."""
-
-    from mergekit_dpt.io import open_checkpoint
-
-    a, b = open_checkpoint(ours), open_checkpoint(theirs)
-    base_r, fts = open_checkpoint(base), [open_checkpoint(p) for p in ft]
-    worst, over, unexplained, total = 0.0, 0, 0, 0
-    for key in a.keys():
-        x, y = a.get_tensor(key).double(), b.get_tensor(key).double()
-        diff = (x - y).abs()
-        worst = max(worst, float(diff.max()))
-        bad = diff > 1e-6
-        total += x.numel()
-        if bad.any():
-            over += int(bad.sum())
-            unexplained += int((bad & ~_at_threshold(key, base_r, fts)).sum())
-    return {"max_abs_diff": worst, "elements_over_1e-6": over, "not_at_a_threshold_tie": unexplained,
-            "elements": total}
+def child_env() -> dict[str, str]:
+    """The children's environment: bytecode cached as an installed package has it (no
+    PYTHONDONTWRITEBYTECODE, no cache prefix that would hide the venvs' own caches)."""
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONDONTWRITEBYTECODE", "PYTHONPYCACHEPREFIX")}
+    env["SOURCE_DATE_EPOCH"] = "1700000000"
+    return env
 
 
-def _at_threshold(key: str, base: Any, fts: list[Any]) -> Any:
-    """Coordinates where some task's |delta| equals its per-tensor top-20% threshold (tie-breaking)."""
-    import torch
+def measured(cmd: list[str], env: dict[str, str], log: Path) -> dict[str, Any]:
+    """Wall seconds and peak RSS (MiB) of ``cmd`` itself, from ``/usr/bin/time`` (a child of ours would
+    report the pages it shares with this process before exec)."""
+    start = time.perf_counter()
+    proc = subprocess.run(["/usr/bin/time", "-f", "%M", "-o", str(log), *cmd], capture_output=True, text=True,
+                          env=env)
+    wall = time.perf_counter() - start
+    if proc.returncode != 0:
+        raise RuntimeError(f"exit {proc.returncode}: {proc.stderr[-2000:]}")
+    rss_kib = int(log.read_text().split()[-1])
+    out: dict[str, Any] = {"wall_s": round(wall, 3), "peak_rss_mib": round(rss_kib / 1024, 1)}
+    last = proc.stdout.strip().splitlines()[-1:] or [""]
+    if last[0].startswith("{"):  # a child that reports its own times (bench_fusionbench.py: its import)
+        out["reported"] = json.loads(last[0])
+    return out
 
-    from mergekit_dpt.select import keep_count
 
-    hit = torch.zeros(base.shape(key), dtype=torch.bool)
-    b = base.get_tensor(key).float()
-    for ft in fts:
-        mag = (ft.get_tensor(key).float() - b).abs()
-        k = max(1, keep_count(mag.numel(), 20))
-        thr = torch.topk(mag.reshape(-1), k).values.min()
-        hit |= mag == thr
-    return hit
+def available_gib() -> float:
+    for line in Path("/proc/meminfo").read_text().splitlines():
+        if line.startswith("MemAvailable:"):
+            return int(line.split()[1]) / 2**20
+    return float("inf")
 
 
-def machine() -> dict[str, Any]:
-    cpu = ""
-    with contextlib.suppress(OSError, StopIteration):
-        cpu = next(line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
-                   if line.startswith("model name"))
-    mem = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
-    return {"cpu": cpu, "cores": os.cpu_count(), "ram_gib": round(mem, 1), "python": platform.python_version(),
-            "date": time.strftime("%Y-%m-%d %H:%M:%S %Z")}
+def too_big(c: Contestant, size_bytes: int, seen: dict[str, tuple[int, float]], limit_gib: float) -> str | None:
+    """Why peer ``c`` is not run at this size (its RSS scaled from a smaller size), or None."""
+    if c.family != "peer" or c.name not in seen:
+        return None
+    bytes_then, rss_mib = seen[c.name]
+    estimate = rss_mib / 1024 * size_bytes / bytes_then
+    room = min(limit_gib, available_gib())
+    if estimate <= room:
+        return None
+    return (f"not run: out of memory expected ({estimate:.1f} GiB estimated from {rss_mib / 1024:.1f} GiB at "
+            f"{bytes_then / 1e9:.2f} GB a file; limit {limit_gib:g} GiB, {available_gib():.1f} GiB available now)")
+
+
+def run_size(args: argparse.Namespace, label: str, size: dict[str, int], seen: dict[str, tuple[int, float]]) -> dict:
+    root = args.work / f"h{size['hidden']}_l{size['layers']}_i{size['intermediate']}_v{size['vocab']}"
+    base, ft1, ft2 = build_models(root, size)
+    tiny = args.work / "start_model"
+    build_models(tiny, {"hidden": 8, "layers": 1, "intermediate": 16, "vocab": 16, "heads": 2})
+    out = args.work / "out"
+    shutil.rmtree(out, ignore_errors=True)
+    out.mkdir(parents=True)
+    file_bytes = (base / "model.safetensors").stat().st_size
+    runs = contestants(args, root, out, tiny)
+    skipped = {c.name: why for c in runs if (why := too_big(c, file_bytes, seen, args.peer_memory_gib))}
+    env = child_env()
+    for c in runs:  # bytecode caches written, nothing timed
+        if c.family == "startup":
+            subprocess.run(c.cmd, capture_output=True, env=env)
+    for r in range(args.rounds):
+        for c in runs:
+            if c.name in skipped:
+                continue
+            if c.output is not None:
+                shutil.rmtree(c.output, ignore_errors=True) if c.output.is_dir() else c.output.unlink(missing_ok=True)
+            try:
+                run = measured(c.cmd, {**env, **c.env}, out / f"{c.name}.time")
+            except RuntimeError as exc:
+                skipped[c.name] = f"failed: {str(exc)[-300:]}"
+                continue
+            c.runs.append(run)
+            print(f"[{label} round {r + 1}] {c.name:18s} {run['wall_s']:8.2f} s {run['peak_rss_mib']:9.1f} MiB",
+                  flush=True)
+    result: dict[str, Any] = {"size": size, "file_bytes": file_bytes, "contestants": {}, "not_run": skipped}
+    for c in runs:
+        if c.runs:
+            best = min(c.runs, key=lambda x: x["wall_s"])
+            result["contestants"][c.name] = {"family": c.family, "wall_s": best["wall_s"],
+                                             "reported": best.get("reported", {}),
+                                             "peak_rss_mib": max(x["peak_rss_mib"] for x in c.runs),
+                                             "rounds": c.runs, "command": " ".join(c.cmd)}
+            if c.family == "peer":
+                seen.setdefault(c.name, (file_bytes, max(x["peak_rss_mib"] for x in c.runs)))
+    result["equality"] = equalities(runs, skipped, base, [ft1, ft2])
+    return result
+
+
+def equalities(runs: list[Contestant], skipped: dict[str, str], base: Path, fts: list[Path]) -> dict[str, Any]:
+    by_name = {c.name: c for c in runs if c.runs and c.name not in skipped}
+    out = {}
+    for ours, peer in PAIRS.items():
+        if ours not in RANDOM and ours in by_name and peer in by_name and by_name[ours].output and by_name[peer].output:
+            ties = (base, fts, 20.0) if ours == "ties_yaml" else None
+            out[f"{ours} vs {peer}"] = compare(by_name[ours].output, by_name[peer].output, ties)  # type: ignore[arg-type]
+    return out
 
 
 def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
-    if args.io_floor:
-        io_floor(*args.io_floor)
-        return
-    base, ft1, ft2 = build_models(args)
-    out = args.workdir / "out"
-    shutil.rmtree(out, ignore_errors=True)
-    out.mkdir(parents=True)
-    write_yaml(out / "ties.yml", base, ft1, ft2)
-    warm([base, ft1, ft2])
-    results: dict[str, Any] = {"machine": machine(), "size": vars(args) | {"workdir": str(args.workdir)}}
-    for name, cmd in contestants(args, base, ft1, ft2, out).items():
-        best = None
-        for i in range(args.repeat):
-            for stale in out.glob(f"{name}*"):
-                if stale.name != "ties.yml":
-                    shutil.rmtree(stale) if stale.is_dir() else stale.unlink()
-            if name == "io_floor":
-                (out / "floor.safetensors").unlink(missing_ok=True)
-            run = timed(cmd, out / f"{name}.{i}.log")
-            best = run if best is None or run["wall_s"] < best["wall_s"] else best
-        results[name] = best
-        print(f"{name:10s} {best['wall_s']:8.2f} s  {best['peak_rss_mib']:8.1f} MiB", flush=True)
-    report(results, out, [ft1, ft2], base)
+    args.work.mkdir(parents=True, exist_ok=True)
+    results: dict[str, Any] = {"machine": machine_info(), "sizes": {}}
+    seen: dict[str, tuple[int, float]] = {}
+    for label in [s for s in args.sizes.split(",") if s]:
+        size = SIZES[label] if label in SIZES else {k: getattr(args, k) for k in SIZES["tiny"]}
+        results["sizes"][label] = run_size(args, label, size, seen)
+        print(markdown(label, results["sizes"][label]), flush=True)
+    text = json.dumps(results, indent=2, default=str)
     if args.json:
-        args.json.write_text(json.dumps(results, indent=2, default=str))
-
-
-def report(results: dict[str, Any], out: Path, fts: list[Path], base: Path) -> None:
-    floor = results.get("io_floor", {}).get("wall_s")
-    mk = results.get("mergekit")
-    for name in ("ties", "sparse", "ties_yaml"):
-        if name in results and floor:
-            results[name]["x_io_floor"] = round(results[name]["wall_s"] / floor, 2)
-        if name in results and mk:
-            results[name]["mergekit_speedup"] = round(mk["wall_s"] / results[name]["wall_s"], 2)
-    if mk and "ties_yaml" in results:
-        results["equality"] = compare(out / "ties_yaml", out / "mergekit", fts, base)
-    print(json.dumps({k: v for k, v in results.items() if k not in ("machine", "size")}, indent=2, default=str))
+        args.json.write_text(text)
+    print(text)
 
 
 if __name__ == "__main__":

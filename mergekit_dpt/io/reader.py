@@ -6,7 +6,6 @@ torch); tensor data is read when asked for, one tensor at a time, into memory th
 
 from __future__ import annotations
 
-import difflib
 import hashlib
 import json
 import os
@@ -23,7 +22,6 @@ from mergekit_dpt.io.info import TensorInfo
 from mergekit_dpt.io.locate import Located, locate
 from mergekit_dpt.io.rawio import sample_ranges
 from mergekit_dpt.io.safetensors_format import SafetensorsFile
-from mergekit_dpt.io.torch_format import TorchFile
 
 
 class TensorFile(Protocol):
@@ -62,7 +60,11 @@ def open_checkpoint(path: str | os.PathLike[str]) -> Checkpoint:
 
 
 def _open_file(path: Path, fmt: str) -> TensorFile:
-    return SafetensorsFile.open(path) if fmt.startswith("safetensors") else TorchFile.open(path)
+    if fmt.startswith("safetensors"):
+        return SafetensorsFile.open(path)
+    from mergekit_dpt.io.torch_format import TorchFile  # pickles: imported only for .pt/.bin files
+
+    return TorchFile.open(path)
 
 
 def _owners(located: Located, files: list[TensorFile]) -> dict[str, int]:
@@ -223,6 +225,8 @@ class Checkpoint:
         self._require_open()
         owner = self._owners.get(key)
         if owner is None:
+            import difflib
+
             close = difflib.get_close_matches(key, self._owners, n=3)
             hint = f"; did you mean {format_names(close)}?" if close else ""
             raise KeyMismatchError(f"{self.path} has no tensor named {key!r}{hint}", missing=[key])

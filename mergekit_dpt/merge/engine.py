@@ -4,18 +4,20 @@ One merge = a :class:`MergePlan` (method, validated parameters, weights, seed, o
 passes over the inputs, tensor by tensor:
 
 1. a global top-K selection per task (if the method asks for one): one :func:`select_scoped`
-   call, exact, two streaming passes for float32 whatever the number of tasks;
+   call, exact (a sampled pass and a gathering pass for float32, whatever the number of tasks);
 2. the TIES majority sign (if asked for): one pass;
 3. the merge pass: for each tensor, read the base and every task's delta into reused buffers,
    restrict to DPT masks, run the method's ``prepare``, trim every delta to its top-K selection,
    ``combine`` (on flat slices of ``CHUNK`` entries for an ``elementwise`` method, else on the
-   whole tensor), add the base, cast to the output dtype, hand to the writer.
+   whole tensor), add the base, cast to the output dtype, hand to the writer. Written merges
+   pipeline it (:mod:`.pipeline`): the next tensor is read while this one is computed and the
+   previous one written.
 
-Peak memory is about (tasks + 2) x the largest tensor (base, deltas, result) plus chunk-sized
-temporaries for elementwise methods (a whole-tensor method's own temporaries come on top); nothing
-scales with the number of tensors. Non-floating tensors, tensors excluded by ``--include``/``--exclude``
-or missing from an input (``--allow-missing``) are copied from the base; tied aliases are merged
-once and written again under each name.
+Peak memory is about (tasks + 3) x the largest tensor (inputs read ahead, inputs being merged,
+results) plus chunk-sized temporaries for elementwise methods (a whole-tensor method's own
+temporaries come on top); nothing scales with the number of tensors. Non-floating tensors, tensors
+excluded by ``--include``/``--exclude`` or missing from an input (``--allow-missing``) are copied
+from the base; tied aliases are merged once and written again under each name.
 """
 
 from __future__ import annotations
@@ -27,12 +29,13 @@ from typing import Any
 
 import torch
 
-from mergekit_dpt.checks import all_finite
 from mergekit_dpt.devices import CPU, DeviceBuffers, is_cpu
-from mergekit_dpt.errors import NonFiniteError, ParameterError
+from mergekit_dpt.errors import ParameterError
 from mergekit_dpt.io import TensorInfo
 from mergekit_dpt.merge import steps
 from mergekit_dpt.merge.context import TaskTensor, TensorStats
+from mergekit_dpt.merge.finite import check_merged, shape_of
+from mergekit_dpt.merge.pipeline import Schedule, pipeline_enabled
 from mergekit_dpt.merge.reading import Fetched, InputSet
 from mergekit_dpt.merge.registry import MethodSpec
 from mergekit_dpt.merge.selection import chunk_slices, keeps_zeros, selection_mask, shrink_to_selection
@@ -45,7 +48,7 @@ from mergekit_dpt.merge.stats import (
 )
 from mergekit_dpt.select import Selection
 
-ASYNC_NUMEL = 1 << 22  # tensors up to this size are double-buffered so writing overlaps computing
+ASYNC_NUMEL: int | None = None  # largest double-buffered tensor (None: see pipeline.Schedule)
 DTYPES: dict[str, torch.dtype | None] = {
     "same": None, "float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16,
     "float64": torch.float64,
@@ -162,7 +165,8 @@ class TensorMerger:
         self._scratch = DeviceBuffers(plan.device)  # keys and masks (on the device)
         self._dev = DeviceBuffers(plan.device)  # device copies of base, deltas, masks, result
         self.nonfinite: dict[str, dict[str, Any]] = {}  # --allow-nonfinite: tensor -> counts and cause
-        self.host_combined: set[str] = set()  # methods whose combine fell back to the CPU (--device cuda)
+        self.host_combined: set[str] = set()  # cpu_only methods whose combine ran on the CPU (--device cuda)
+        self._merged = set(plan.inputs.keys)
 
     def bytes_of(self, key: str) -> int:
         inputs = self.plan.inputs
@@ -295,18 +299,17 @@ class TensorMerger:
     def _combine(self, key: str, base: torch.Tensor, deltas: list[torch.Tensor], stats: TensorStats) -> torch.Tensor:
         """The method's merged delta, checked and flat."""
         params, weights = self.plan.for_tensor(key)
-        try:
-            result = self.plan.spec.combine(base, deltas, weights, params, stats)
-        except RuntimeError as exc:  # a method whose code builds CPU tensors: run it on the CPU instead
-            if is_cpu(self.device) or "device" not in str(exc):
-                raise
-            self.host_combined.add(self.plan.spec.name)
+        spec = self.plan.spec
+        if spec.cpu_only and not is_cpu(self.device):  # declared: its code builds CPU tensors
+            self.host_combined.add(spec.name)
             host = replace(stats, masks=[m.cpu() for m in stats.masks])
-            result = self.plan.spec.combine(base.cpu(), [d.cpu() for d in deltas], weights, params, host)
+            result = spec.combine(base.cpu(), [d.cpu() for d in deltas], weights, params, host)
             result = result.to(self.device) if isinstance(result, torch.Tensor) else result
+        else:
+            result = spec.combine(base, deltas, weights, params, stats)
         if not isinstance(result, torch.Tensor) or result.numel() != base.numel():
             raise ParameterError(f"method {self.plan.spec.name!r} returned a {type(result).__name__} "
-                                 f"{_shape_of(result)} for tensor {key!r} of shape {list(self.plan.inputs.shape(key))}")
+                                 f"{shape_of(result)} for tensor {key!r} of shape {list(self.plan.inputs.shape(key))}")
         return result.reshape(-1)
 
     def copy(self, key: str, slot: str = "0") -> torch.Tensor:
@@ -325,81 +328,54 @@ class TensorMerger:
 
     def _check_finite(self, key: str, values: torch.Tensor, sources: list[torch.Tensor],
                       cast_from: torch.dtype | None) -> None:
-        """A merged or cast tensor that became NaN/Inf: an error (or, with --allow-nonfinite, a record).
-
-        ``sources`` are what ``values`` came from (base and deltas for a merge, the uncast values for a
-        cast): non-finite values already there are the inputs', not an overflow.
-        """
-        if all_finite(values):
-            return
-        bad = int((~torch.isfinite(values)).sum())
-        inherited = sum(int((~torch.isfinite(s)).sum()) for s in sources if not all_finite(s))
-        if self.plan.inputs.allow_nonfinite:
-            entry = self.nonfinite.setdefault(key, {"nonfinite": 0, "of": values.numel(), "cause": ""})
-            entry["nonfinite"] = max(entry["nonfinite"], bad)
-            entry["cause"] = _cause(self.plan, values, cast_from, inherited)
-            return
-        raise NonFiniteError(
-            f"tensor {key!r} would be written with {bad:,} of {values.numel():,} values NaN or Inf: "
-            f"{_cause(self.plan, values, cast_from, inherited)}. Nothing was written; "
-            + _advice(cast_from, inherited)
-        )
+        check_merged(self.plan.spec.name, self.plan.inputs.allow_nonfinite, self.nonfinite, key, values, sources,
+                     cast_from)
 
     def tensors(self, progress: Progress | None = None,
                 overlap: bool = False) -> Iterator[tuple[str, torch.Tensor, bool]]:
-        """(name, value, sync) for every output tensor, in name order, aliases right after their tensor.
+        """(name, value, sync) for every output tensor, aliases right after their tensor.
 
-        A value is borrowed until the next one is produced; with ``overlap``, tensors of at most
-        ASYNC_NUMEL entries alternate between two buffer slots, so a value stays valid while the
-        next one is computed (``sync`` is False), and the caller may write it in the background.
+        A value is borrowed until the next one is produced. With ``overlap`` (and the pipeline not
+        switched off, see :func:`pipeline_enabled`) the merge is pipelined: a reader thread reads the
+        next tensor's inputs into its own buffers while this one is computed, and a value stays valid
+        while the next one is computed (``sync`` False), so the caller may write it in the background.
+        Tensors then come in an order of their own (two of the largest are not computed back to back);
+        writers place tensors by name, so the bytes written are the same.
         """
         inputs = self.plan.inputs
-        merged = set(inputs.keys)
-        by_canonical: dict[str, list[str]] = {}
-        for alias, canonical in inputs.aliases.items():
-            by_canonical.setdefault(canonical, []).append(alias)
+        overlap = overlap and pipeline_enabled()
+        schedule = Schedule(self._canonical(), [inputs.numel(k) for k in self._canonical()], inputs.num_tasks + 1,
+                            overlap, ASYNC_NUMEL)
         meter = _Meter(progress, "merging", _pass_bytes(inputs), len(inputs.output_keys()))
-        keys = [k for k in inputs.output_keys() if k not in inputs.aliases]
         prefetch = overlap and inputs.can_prefetch()
         reader = ThreadPoolExecutor(1, thread_name_prefix="dptmerge-read") if prefetch else None
         ahead: Future[Fetched] | None = None
         try:
-            for index, key in enumerate(keys):
+            for index, key in enumerate(schedule.keys):
+                slot, nxt = schedule.slot(index), schedule.next_key(index)
                 fetched = ahead.result() if ahead is not None else None
+                if fetched is None and prefetch and key in self._merged:
+                    fetched = inputs.fetch(key, slot)  # no read-ahead possible: read into the slot now
                 ahead = None
-                nxt = keys[index + 1] if index + 1 < len(keys) else None
-                if reader is not None and nxt in merged and inputs.numel(nxt) <= ASYNC_NUMEL:
-                    ahead = reader.submit(inputs.fetch, nxt, str((index + 1) % 2))  # read while computing
-                small = overlap and inputs.numel(key) <= ASYNC_NUMEL
-                slot = str(index % 2) if small else "big"
-                value = self.merge(key, slot, fetched) if key in merged else self.copy(key, slot)
-                value = value.view(inputs.shape(key))
-                yield key, value, not small
-                for alias in sorted(by_canonical.get(key, [])):
-                    yield alias, value, not small
-                meter(self.bytes_of(key) if key in merged else 0, 1 + len(by_canonical.get(key, [])))
+                if reader is not None and nxt in self._merged and schedule.can_read_ahead(index):
+                    ahead = reader.submit(inputs.fetch, nxt, schedule.slot(index + 1))  # read while computing
+                value = self.merge(key, slot, fetched) if key in self._merged else self.copy(key, slot)
+                yield from self._emit(key, value, not schedule.can_read_ahead(index), meter)
         finally:
+            if ahead is not None:
+                ahead.cancel()
             if reader is not None:
                 reader.shutdown(wait=True)
 
+    def _canonical(self) -> list[str]:
+        inputs = self.plan.inputs
+        return [k for k in inputs.output_keys() if k not in inputs.aliases]
 
-def _cause(plan: MergePlan, values: torch.Tensor, cast_from: torch.dtype | None, inherited: int) -> str:
-    if inherited:
-        where = "the inputs" if cast_from is None else "the values before the cast"
-        return f"{where} already held {inherited:,} NaN/Inf values"
-    if cast_from is not None:
-        return (f"overflow in the cast from {str(cast_from).replace('torch.', '')} to "
-                f"{str(values.dtype).replace('torch.', '')} (largest finite value {torch.finfo(values.dtype).max:.4g})")
-    return f"overflow in the arithmetic of {plan.spec.name!r} (the inputs are finite)"
-
-
-def _advice(cast_from: torch.dtype | None, inherited: int) -> str:
-    if inherited:
-        return "fix the input, or pass --allow-nonfinite to write it anyway"
-    if cast_from is not None:
-        return "choose a wider --dtype (float32 or bfloat16), or pass --allow-nonfinite to write it anyway"
-    return "lower --lambda or --weights, or pass --allow-nonfinite to write it anyway"
-
-
-def _shape_of(value: object) -> str:
-    return f"of shape {list(value.shape)}" if isinstance(value, torch.Tensor) else ""
+    def _emit(self, key: str, value: torch.Tensor, sync: bool,
+              meter: _Meter) -> Iterator[tuple[str, torch.Tensor, bool]]:
+        inputs = self.plan.inputs
+        value = value.view(inputs.shape(key))
+        aliases = sorted(a for a, c in inputs.aliases.items() if c == key)
+        for name in (key, *aliases):
+            yield name, value, sync
+        meter(self.bytes_of(key) if key in self._merged else 0, 1 + len(aliases))

@@ -150,13 +150,22 @@ class InputSet:
         return all(s.files for s in stores) and all(t.kind != "vector" for t in self.tasks)
 
     def fetch(self, key: str, slot: str) -> Fetched:
-        """Read ``key``'s stored base and task tensors into the buffers of ``slot`` (I/O only)."""
+        """Read ``key``'s stored base and task tensors into the buffers of ``slot`` (I/O only).
+
+        Slot ``"big"`` reads into the buffers that :meth:`read_base` and the deltas use (the
+        statistics passes have already touched them: no second set of the largest tensor's size).
+        Buffers are keyed by (name, dtype), and a delta source writes into its ``out`` buffer only
+        when the stored dtype differs from the compute dtype, so a read into ``"big"`` never
+        overwrites what the tensor being computed uses.
+        """
         n = self.numel(key)
-        base = self.base.get_tensor(key, out=self.buffers.get(f"pre{slot}.base", n, self.base.dtype(key)))
+        names = (["base"] + [f"delta{i}" for i in range(self.num_tasks)] if slot == "big" else
+                 [f"pre{slot}.base"] + [f"pre{slot}.{i}" for i in range(self.num_tasks)])
+        base = self.base.get_tensor(key, out=self.buffers.get(names[0], n, self.base.dtype(key)))
         tasks: list[torch.Tensor | None] = []
         for i, t in enumerate(self.tasks):
             if t.store is not None:
-                buf = self.buffers.get(f"pre{slot}.{i}", n, t.store.dtype(key))
+                buf = self.buffers.get(names[i + 1], n, t.store.dtype(key))
                 tasks.append(t.store.get_tensor(key, out=buf).reshape(-1))
             else:
                 tasks.append(None)

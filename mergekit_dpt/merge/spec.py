@@ -14,6 +14,9 @@ A method is a name, a typed parameter dataclass (:mod:`.params`), and small func
 ``elementwise=True`` promises that ``combine`` treats every coordinate on its own; the engine may
 then call it on flat slices of the tensors to bound its memory (a slice gives exactly the entries
 the whole tensor would). Otherwise ``combine`` gets whole tensors in the parameter's shape.
+``cpu_only=True`` declares that ``combine`` builds CPU tensors of its own (``torch.tensor(...)``
+without a device): with ``--device cuda`` the engine then hands it CPU tensors and moves the result
+back. Every built-in method computes on the device of its inputs (``cpu_only=False``, the default).
 This module imports no method: the methods import it, the registry imports both.
 """
 
@@ -58,6 +61,8 @@ class MethodSpec:
     check: Check | None = None  # (params, weights): ParameterError for a bad combination, else what is
     #   needed: "masks" (every task needs a --mask), "material_masks" (DPT materials bring their own), None
     elementwise: bool = False  # True: combine treats coordinates independently (the engine may slice)
+    cpu_only: bool = False  # True: combine needs CPU tensors (with --device cuda the engine moves its
+    #   inputs to the CPU and its result back); False: it computes on whatever device its inputs are on
 
     def request(self, params: Any, num_tasks: int) -> Request:
         return self.stats(params, num_tasks) if self.stats is not None else NO_REQUEST

@@ -9,8 +9,10 @@ and the bucket primitives of fused two-pass consumers (``bucket_rank``,
 ``resolve_bucket``). Other packages import only from ``mergekit_dpt.select``.
 """
 
+import importlib
+from typing import TYPE_CHECKING, Any
+
 from mergekit_dpt.select.buckets import BucketRank, bucket_rank, resolve_bucket
-from mergekit_dpt.select.gather import Allocation, EligiblePool, TopKAllocator
 from mergekit_dpt.select.inmemory import bracket_selection
 from mergekit_dpt.select.keys import key_bits, key_dtype, key_to_float, magnitude_keys
 from mergekit_dpt.select.radix import RADIX_BITS, RankAnswer, RankQuery, find_ranks, scope_sizes, top_histograms
@@ -23,8 +25,24 @@ from mergekit_dpt.select.selection import (
     select_topk,
     topk_mask,
 )
-from mergekit_dpt.select.sharded import Collective, ShardedTopK, sharded_topk
 from mergekit_dpt.select.source import MappingSource, SubsetSource, TensorSource, as_source
+
+if TYPE_CHECKING:
+    from mergekit_dpt.select.gather import Allocation, EligiblePool, TopKAllocator
+    from mergekit_dpt.select.sharded import Collective, ShardedTopK, sharded_topk
+
+# DPT's selections, imported on first use (a merge does not need them)
+_LAZY = {"Allocation": "gather", "EligiblePool": "gather", "TopKAllocator": "gather",
+         "Collective": "sharded", "ShardedTopK": "sharded", "sharded_topk": "sharded"}
+
+
+def __getattr__(name: str) -> Any:
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module 'mergekit_dpt.select' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"mergekit_dpt.select.{module}"), name)
+    globals()[name] = value
+    return value
 
 __all__ = [
     "RADIX_BITS",
