@@ -193,6 +193,8 @@ def run_size(args: argparse.Namespace, label: str, size: dict[str, int], seen: d
                 skipped[c.name] = f"failed: {str(exc)[-300:]}"
                 continue
             c.runs.append(run)
+            if c.output is not None and not _compared(c.name, skipped):  # keep only outputs compared at the end
+                shutil.rmtree(c.output, ignore_errors=True) if c.output.is_dir() else c.output.unlink(missing_ok=True)
             print(f"[{label} round {r + 1}] {c.name:18s} {run['wall_s']:8.2f} s {run['peak_rss_mib']:9.1f} MiB",
                   flush=True)
     result: dict[str, Any] = {"size": size, "file_bytes": file_bytes, "contestants": {}, "not_run": skipped}
@@ -207,6 +209,13 @@ def run_size(args: argparse.Namespace, label: str, size: dict[str, int], seen: d
                 seen.setdefault(c.name, (file_bytes, max(x["peak_rss_mib"] for x in c.runs)))
     result["equality"] = equalities(runs, skipped, base, [ft1, ft2])
     return result
+
+
+def _compared(name: str, skipped: dict[str, str]) -> bool:
+    """Whether the output of ``name`` is compared entry by entry at the end (the 1.1B model's outputs are
+    4.4 GB each: the others are removed as soon as they are timed)."""
+    pairs = [(ours, peer) for ours, peer in PAIRS.items() if ours not in RANDOM]
+    return any(name in pair and not ({ours, peer} & set(skipped)) for pair in pairs for ours, peer in [pair])
 
 
 def equalities(runs: list[Contestant], skipped: dict[str, str], base: Path, fts: list[Path]) -> dict[str, Any]:

@@ -244,11 +244,13 @@ def _from_recipe(path: str, flags: InputOptions, raw: dict[str, Any], output: st
                  max_shard_size: str | None, masks: dict[str, str], weights: str | None) -> MergeJob:
     """The recipe's merge, with every flag given on the command line taking precedence."""
     from mergekit_dpt.merge.recipes import load_recipe
+    from mergekit_dpt.merge.recipes.run import adapted_models
     from mergekit_dpt.taskvector.options import InputOptions
 
     r = load_recipe(path)
     opts = r.options
-    from_recipe = InputOptions(base=r.base, names=r.names, include=opts.get("include"), exclude=opts.get("exclude"),
+    base, inputs = adapted_models(r)
+    from_recipe = InputOptions(base=base, names=r.names, include=opts.get("include"), exclude=opts.get("exclude"),
                                allow_missing=bool(opts.get("allow_missing", False)),
                                allow_nonfinite=bool(opts.get("allow_nonfinite", False)),
                                task_vectors=bool(opts.get("task_vectors", False)), dtype=opts.get("dtype"))
@@ -256,7 +258,7 @@ def _from_recipe(path: str, flags: InputOptions, raw: dict[str, Any], output: st
     if r.config is not None and not r.config.uniform() and (raw or masks or weights is not None or flags.names):
         raise click.UsageError(f"{path} sets its parameters per tensor (slices, gradients or filters); change them "
                                "in the YAML, not with -p/--k/--lambda/--weights/--mask/--names")
-    return MergeJob(r.method, list(r.inputs), options, {**r.params, **raw},
+    return MergeJob(r.method, inputs, options, {**r.params, **raw},
                     weights if weights is not None else r.weights, {**r.masks, **masks},
                     output or opts.get("output") or "", seed if seed is not None else opts.get("seed", 0),
                     max_shard_size or opts.get("max_shard_size"), recipe=r)

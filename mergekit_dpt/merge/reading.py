@@ -23,7 +23,7 @@ from mergekit_dpt.errors import KeyMismatchError, ParameterError, format_names
 from mergekit_dpt.merge.masks import MaskFile, open_mask
 from mergekit_dpt.taskvector import TaskVector
 from mergekit_dpt.taskvector.deltas import DeltaSource, ZeroDelta
-from mergekit_dpt.taskvector.loading import default_names, load_inputs
+from mergekit_dpt.taskvector.loading import default_names, load_inputs, open_input
 from mergekit_dpt.taskvector.stores import Buffers, compute_dtype
 
 InputLike = str | os.PathLike[str] | TaskVector | Mapping[str, torch.Tensor]
@@ -255,12 +255,8 @@ def open_inputs(
 
 
 def _open_store(item: Any) -> Any:
-    from mergekit_dpt.io import open_checkpoint
-    from mergekit_dpt.taskvector.stores import DictStore
-
-    if isinstance(item, Mapping):
-        return DictStore(item, "<base>")
-    return open_checkpoint(item)
+    """A path, a state dict, a ``BASE+ADAPTER`` model or a store passed through (as every input is opened)."""
+    return open_input(item, "<base>")
 
 
 def _attach_masks(tasks: list[TaskInput], masks: Mapping[str, Any], labels: Sequence[str]) -> None:

@@ -170,11 +170,38 @@ def rank_window(values: torch.Tensor, drop_top: int, keep: int) -> torch.Tensor:
     """Per row (last dimension): keep the entries ranked drop_top+1 .. drop_top+keep by |x|.
 
     Ranks are by descending magnitude, ties in position order (a stable sort), as Model
-    Breadcrumbs' two top-k masks (remove the largest, then keep the largest of the rest).
+    Breadcrumbs' two top-k masks (remove the largest, then keep the largest of the rest). Computed
+    without sorting: the top-m set of a row under that order is every entry above the m-th largest
+    magnitude plus the first (by position) of those equal to it, as many as m allows.
     """
-    order = torch.argsort(values.abs(), dim=-1, descending=True, stable=True)
+    magnitude = values.abs()
+    if not bool(torch.isfinite(magnitude).all()):  # NaN has no place in a threshold: rank by the stable sort
+        return _sorted_rank_window(magnitude, drop_top, keep)
+    return top_count(magnitude, drop_top + keep) & ~top_count(magnitude, drop_top)
+
+
+def top_count(magnitude: torch.Tensor, m: int) -> torch.Tensor:
+    """Per row: the m largest entries of ``magnitude`` (finite), ties broken by position (first kept)."""
+    n = magnitude.shape[-1]
+    if m <= 0 or n == 0:
+        return torch.zeros(magnitude.shape, dtype=torch.bool, device=magnitude.device)
+    if m >= n:
+        return torch.ones(magnitude.shape, dtype=torch.bool, device=magnitude.device)
+    if m <= n // 2:  # the m-th largest: the smallest of the m largest, or the largest of the n - m + 1 smallest
+        cut = magnitude.topk(m, dim=-1, sorted=False).values.amin(-1, keepdim=True)
+    else:
+        cut = magnitude.topk(n - m + 1, dim=-1, largest=False, sorted=False).values.amax(-1, keepdim=True)
+    above = magnitude > cut
+    at = magnitude == cut
+    quota = m - above.sum(-1, keepdim=True)
+    return above | (at & (at.cumsum(-1) <= quota))
+
+
+def _sorted_rank_window(magnitude: torch.Tensor, drop_top: int, keep: int) -> torch.Tensor:
+    """:func:`rank_window` by a stable descending sort (the definition; also for non-finite rows)."""
+    order = torch.argsort(magnitude, dim=-1, descending=True, stable=True)
     rank = torch.empty_like(order)
-    positions = torch.arange(values.shape[-1], device=values.device).expand_as(order)
+    positions = torch.arange(magnitude.shape[-1], device=magnitude.device).expand_as(order)
     rank.scatter_(-1, order, positions)
     return (rank >= drop_top) & (rank < drop_top + keep)
 

@@ -105,7 +105,7 @@ def load_inputs(
     """
     labels = [_label(item, n) for n, item in enumerate(inputs)]
     task_names = list(names) if names is not None else default_names(labels)
-    base_reader = _open(base, "<base>") if base is not None else None
+    base_reader = open_input(base, "<base>") if base is not None else None
     loaded = [_load_one(name, item, label, base_reader, task_vectors)
               for name, item, label in zip(task_names, inputs, labels)]
     if base_reader is None and not task_vectors:
@@ -126,7 +126,7 @@ def _load_one(name: str, item: Any, label: str, base: Any, task_vectors: bool) -
         return _load_adapted(name, item, label, base)
     if isinstance(item, (str, os.PathLike)) and is_adapter(item):
         return _load_adapter(name, item, label, base)
-    reader = _open(item, label)
+    reader = open_input(item, label)
     meta = reader.metadata()
     if is_task_vector(meta) or base is None:  # without a base, files are task vectors (see _refuse_finetunes)
         if base is not None:
@@ -232,7 +232,7 @@ def _label(item: object, index: int) -> str:
     return str(item)
 
 
-def _open(item: Any, label: str) -> Any:
+def open_input(item: Any, label: str) -> Any:
     """A reader for a path, a store passed through, or a DictStore over an in-memory state dict."""
     from mergekit_dpt.io import open_checkpoint
     from mergekit_dpt.taskvector.stores import DictStore

@@ -120,3 +120,27 @@ def test_consensus_mask_counts() -> None:
 def test_disjoint_merge_rejects_unknown_modes() -> None:
     with pytest.raises(ValueError, match="mode"):
         steps.disjoint_merge([torch.ones(2)], [1.0], torch.ones(2), "median")
+
+
+@pytest.mark.parametrize("kind", ["normal", "ties", "zeros"])
+def test_rank_window_equals_the_stable_sort(kind: str) -> None:
+    """The threshold form of the rank window selects exactly what ranking by a stable sort selects."""
+    gen = torch.Generator().manual_seed(3)
+    for shape in [(64, 512), (1, 1000), (7, 5), (300, 301)]:
+        x = torch.randn(shape, generator=gen)
+        if kind == "ties":
+            x = torch.round(x * 3) / 3  # many equal magnitudes, of both signs
+        if kind == "zeros":
+            x[:, ::3] = 0.0
+            x[:, 1::5] = -0.0
+        n = shape[-1]
+        windows = [(0, n // 7), (n // 100, n * 15 // 100), (0, n), (n, 0), (1, n - 1), (0, 0), (n // 2, n // 2 + 1)]
+        for drop, keep in windows:
+            expected = steps._sorted_rank_window(x.abs(), drop, keep)
+            assert torch.equal(steps.rank_window(x, drop, keep), expected), (shape, drop, keep)
+            assert int(expected.sum()) == x.shape[0] * max(0, min(keep, n - drop))
+
+
+def test_rank_window_with_nan_uses_the_sort() -> None:
+    row = torch.tensor([[1.0, float("nan"), 3.0, 2.0]])
+    assert steps.rank_window(row, 0, 2).tolist() == [[False, True, True, False]]  # NaN sorts above every number

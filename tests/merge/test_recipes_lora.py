@@ -159,3 +159,24 @@ def test_cli_runs_a_config_with_an_adapter_and_records_it(folder: Path, monkeypa
     adapted = record["recipe"]["models"]["llama2+adapter"]
     assert adapted["model"] == "llama2" and adapted["adapter"] == "adapter" and adapted["fingerprint"]
     assert record["recipe"]["models"]["orca"]["fingerprint"] != adapted["fingerprint"]
+
+
+def test_toml_adapter_key_through_the_cli(folder: Path) -> None:
+    """`dptmerge merge --recipe lora.toml` merges the adapted model as the library call does."""
+    from click.testing import CliRunner
+
+    from mergekit_dpt.cli import main
+
+    (folder / "lora-cli.toml").write_text('method = "task_arithmetic"\nbase = "llama2"\n'
+                                          '[[inputs]]\npath = "orca"\n'
+                                          '[[inputs]]\npath = "llama2"\nadapter = "adapter"\n')
+    write_recipe(load_recipe(folder / "lora-cli.toml"), folder / "out-lib", overwrite=True)
+    result = CliRunner().invoke(main, ["merge", "--recipe", str(folder / "lora-cli.toml"), "-o",
+                                       str(folder / "out-cli"), "-q"])
+    assert result.exit_code == 0, result.output
+    lib, cli, base, merged = (_state(folder / n) for n in ("out-lib", "out-cli", "llama2", "merged"))
+    orca = _state(folder / "orca")
+    for key in lib:
+        assert torch.equal(lib[key], cli[key]), key
+        expected = orca[key].double() + merged[key].double() - base[key].double()  # base + both deltas
+        assert torch.allclose(cli[key].double(), expected, atol=1e-5), key

@@ -164,14 +164,9 @@ def merge_recipe(recipe: Recipe, *, dtype: str | None = None, seed: int = 0, **o
     out_dtype = dtype or recipe.options.get("dtype", "same")
     config: MergekitConfig | None = recipe.config
     if config is None or config.uniform():
-        base, inputs, opened = _adapted(recipe)
-        try:
-            plan = build_plan(recipe.method, base, inputs, weights=recipe.weights, dtype=out_dtype,
-                              seed=seed, params=recipe.params, **options)
-        except BaseException:
-            for store in opened:
-                store.close()
-            raise
+        base, inputs = adapted_models(recipe)
+        plan = build_plan(recipe.method, base, inputs, weights=recipe.weights, dtype=out_dtype,
+                          seed=seed, params=recipe.params, **options)
         return RecipeResult(plan, recipe, None)
     layout = open_layout(config)
     try:
@@ -187,26 +182,18 @@ def merge_recipe(recipe: Recipe, *, dtype: str | None = None, seed: int = 0, **o
     return RecipeResult(plan, recipe, layout, resolve)
 
 
-def _adapted(recipe: Recipe) -> tuple[Any, list[Any], list[Any]]:
-    """A TOML recipe's base and inputs, with ``adapter =`` entries opened as adapted models."""
-    base: Any = recipe.base
-    inputs: list[Any] = list(recipe.inputs)
-    opened: list[Any] = []
-    try:
-        if "base" in recipe.adapters and base is not None:
-            adapter = recipe.adapters["base"]
-            base = open_model(str(base).removesuffix(f"+{adapter}"), adapter)
-            opened.append(base)
-        for i, path in enumerate(recipe.inputs):
-            if str(i) in recipe.adapters:  # the TOML reader wrote PATH+ADAPTER
-                adapter = recipe.adapters[str(i)]
-                inputs[i] = open_model(path.removesuffix(f"+{adapter}"), adapter)
-                opened.append(inputs[i])
-    except BaseException:
-        for store in opened:
-            store.close()
-        raise
-    return base, inputs, opened
+def adapted_models(recipe: Recipe) -> tuple[Any, list[Any]]:
+    """A TOML recipe's base and inputs, ``adapter =`` entries as ``BASE+ADAPTER`` models: opened by the
+    merge's own input reading (so an adapter on the merge base is its exact delta, as on the command line)."""
+    from mergekit_dpt.taskvector.adapted import AdaptedModel
+
+    def model(item: Any, slot: str) -> Any:
+        if slot not in recipe.adapters or item is None:
+            return item
+        adapter = recipe.adapters[slot]
+        return AdaptedModel(str(item).removesuffix(f"+{adapter}"), adapter)  # the TOML reader wrote PATH+ADAPTER
+
+    return model(recipe.base, "base"), [model(item, str(i)) for i, item in enumerate(recipe.inputs)]
 
 
 def write_recipe(recipe: Recipe, output: str | os.PathLike[str], *, max_shard_size: int | str | None = None,
