@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from mergekit_dpt.io import open_checkpoint
 from mergekit_dpt.merge import merge
 from tests import helpers
 from tests.helpers import perturb, write
@@ -67,3 +69,19 @@ def same(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor], atol: float = 0
 
 def close(a: list[float], b: list[float], atol: float = 1e-6) -> bool:
     return torch.allclose(torch.tensor(a, dtype=torch.float64), torch.tensor(b, dtype=torch.float64), atol=atol)
+
+
+def read_state(path: Path) -> dict[str, torch.Tensor]:
+    """Every tensor of a checkpoint (file or folder), in memory."""
+    with open_checkpoint(path) as ckpt:
+        return {k: ckpt.get_tensor(k) for k in ckpt.keys()}
+
+
+def slerp64(t: float, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """SLERP's closed form in float64 over the flattened tensors, linear when nearly colinear (mergekit's 0.9995)."""
+    a64, b64 = a.double().reshape(-1), b.double().reshape(-1)
+    cos = float(a64 @ b64 / (a64.norm() * b64.norm()))
+    if abs(cos) > 0.9995:
+        return ((1 - t) * a64 + t * b64).reshape(a.shape)
+    omega = math.acos(cos)
+    return ((math.sin((1 - t) * omega) * a64 + math.sin(t * omega) * b64) / math.sin(omega)).reshape(a.shape)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import pytest
@@ -11,6 +10,7 @@ import torch
 from mergekit_dpt.errors import ParameterError
 from mergekit_dpt.io import open_checkpoint
 from mergekit_dpt.merge.recipes import load_recipe, parse_mergekit_yaml, write_recipe
+from tests.merge.mergehelpers import read_state, slerp64
 
 EXAMPLES = Path(__file__).parent / "mergekit_examples"
 
@@ -34,18 +34,6 @@ def folder(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return root
 
 
-def _state(path: Path) -> dict[str, torch.Tensor]:
-    with open_checkpoint(path) as ckpt:
-        return {k: ckpt.get_tensor(k) for k in ckpt.keys()}
-
-
-def _slerp64(t: float, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    a64, b64 = a.double().reshape(-1), b.double().reshape(-1)
-    cos = float(a64 @ b64 / (a64.norm() * b64.norm()))
-    if abs(cos) > 0.9995:
-        return ((1 - t) * a64 + t * b64).reshape(a.shape)
-    omega = math.acos(cos)
-    return ((math.sin((1 - t) * omega) * a64 + math.sin(t * omega) * b64) / math.sin(omega)).reshape(a.shape)
 
 
 def _run(folder: Path, name: str, text: str, monkeypatch: pytest.MonkeyPatch) -> dict[str, torch.Tensor]:
@@ -53,11 +41,11 @@ def _run(folder: Path, name: str, text: str, monkeypatch: pytest.MonkeyPatch) ->
     (folder / name).write_text(text)
     out = folder / f"out-{name}"
     write_recipe(load_recipe(name), out, overwrite=True)
-    return _state(out)
+    return read_state(out)
 
 
 def test_the_adapter_changes_the_model(folder: Path) -> None:
-    base, merged = _state(folder / "llama2"), _state(folder / "merged")
+    base, merged = read_state(folder / "llama2"), read_state(folder / "merged")
     changed = [k for k in base if not torch.equal(base[k], merged[k])]
     assert changed and all(any(m in k for m in ("q_proj", "v_proj", "up_proj")) for k in changed)
 
@@ -68,25 +56,25 @@ def test_slerp_of_a_model_and_base_plus_adapter_equals_the_merged_model(folder: 
             "      - model: llama2+adapter\n        layer_range: [0, 6]\nmerge_method: slerp\nbase_model: orca\n"
             "parameters:\n  t:\n    - filter: self_attn\n      value: [0, 1]\n    - value: 0.3\ndtype: float32\n")
     out = _run(folder, "lora-slerp.yml", text, monkeypatch)
-    orca, merged = _state(folder / "orca"), _state(folder / "merged")
+    orca, merged = read_state(folder / "orca"), read_state(folder / "merged")
     assert set(out) == set(orca)
     for key in orca:
         parts = key.split(".")
         t = int(parts[parts.index("layers") + 1]) / 5 if "self_attn" in key else 0.3
-        expected = _slerp64(t, orca[key], merged[key]).float()
+        expected = slerp64(t, orca[key], merged[key]).float()
         assert torch.allclose(out[key], expected, atol=1e-6, rtol=0), key
 
 
 def test_lora_slerp_fixture(folder: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     out = _run(folder, "lora-slerp.yml", (EXAMPLES / "lora-slerp.yml").read_text(), monkeypatch)
-    orca, merged = _state(folder / "orca"), _state(folder / "merged")
+    orca, merged = read_state(folder / "orca"), read_state(folder / "merged")
     for key in orca:
         parts = key.split(".")
         t = 0.3
         if "self_attn" in key:
             x = int(parts[parts.index("layers") + 1]) / 5 * 2  # t (n - 1) over the anchors [0, 0.5, 1]
             t = (1 - (x - int(x))) * [0, 0.5, 1][int(x)] + (x - int(x)) * [0, 0.5, 1][min(int(x) + 1, 2)]
-        expected = _slerp64(t, orca[key], merged[key]).float()
+        expected = slerp64(t, orca[key], merged[key]).float()
         assert torch.allclose(out[key], expected, atol=1e-6, rtol=0), key
 
 
@@ -94,7 +82,7 @@ def test_linear_with_the_adapted_model_as_base(folder: Path, monkeypatch: pytest
     text = ("models:\n  - model: llama2+adapter\n    parameters: {weight: 0.7}\n  - model: orca\n"
             "    parameters: {weight: 0.3}\nmerge_method: linear\ndtype: float32\n")
     out = _run(folder, "lora-linear.yml", text, monkeypatch)
-    orca, merged = _state(folder / "orca"), _state(folder / "merged")
+    orca, merged = read_state(folder / "orca"), read_state(folder / "merged")
     for key in orca:
         expected = (0.7 * merged[key].double() + 0.3 * orca[key].double()).float()
         assert torch.allclose(out[key], expected, atol=1e-6, rtol=0), key
@@ -106,7 +94,7 @@ def test_task_arithmetic_delta_is_the_adapted_model_minus_the_merge_base(folder:
     text = ("models:\n  - model: orca+adapter\n    parameters: {weight: 0.5}\nmerge_method: task_arithmetic\n"
             "base_model: llama2\ndtype: float32\n")
     out = _run(folder, "lora-ta.yml", text, monkeypatch)
-    base, orca, merged = _state(folder / "llama2"), _state(folder / "orca"), _state(folder / "merged")
+    base, orca, merged = read_state(folder / "llama2"), read_state(folder / "orca"), read_state(folder / "merged")
     for key in base:
         lora_delta = merged[key].double() - base[key].double()  # the adapter's delta, as peft forms it
         expected = base[key].double() + 0.5 * (orca[key].double() + lora_delta - base[key].double())
@@ -118,7 +106,7 @@ def test_toml_adapter_key(folder: Path) -> None:
                                       '[[inputs]]\npath = "orca"\nweight = 0.25\n'
                                       '[[inputs]]\npath = "llama2"\nadapter = "adapter"\nweight = 0.75\n')
     write_recipe(load_recipe(folder / "lora.toml"), folder / "out-toml", overwrite=True)
-    out, orca, merged = _state(folder / "out-toml"), _state(folder / "orca"), _state(folder / "merged")
+    out, orca, merged = read_state(folder / "out-toml"), read_state(folder / "orca"), read_state(folder / "merged")
     from mergekit_dpt.provenance import read_provenance
 
     with open_checkpoint(folder / "out-toml") as ckpt:
@@ -149,10 +137,10 @@ def test_cli_runs_a_config_with_an_adapter_and_records_it(folder: Path, monkeypa
                                     "  - model: llama2+adapter\nparameters: {t: 0.5}\ndtype: float32\n")
     result = CliRunner().invoke(main, ["merge", "--recipe", "cli.yml", "-o", "out-cli", "-q"], catch_exceptions=False)
     assert result.exit_code == 0, result.output
-    orca, merged = _state(folder / "orca"), _state(folder / "merged")
-    out = _state(folder / "out-cli")
+    orca, merged = read_state(folder / "orca"), read_state(folder / "merged")
+    out = read_state(folder / "out-cli")
     key = "model.layers.2.self_attn.q_proj.weight"
-    assert torch.allclose(out[key], _slerp64(0.5, orca[key], merged[key]).float(), atol=1e-6, rtol=0)
+    assert torch.allclose(out[key], slerp64(0.5, orca[key], merged[key]).float(), atol=1e-6, rtol=0)
     with open_checkpoint(folder / "out-cli") as ckpt:
         record = read_provenance(ckpt.metadata())
     assert record is not None
@@ -174,8 +162,8 @@ def test_toml_adapter_key_through_the_cli(folder: Path) -> None:
     result = CliRunner().invoke(main, ["merge", "--recipe", str(folder / "lora-cli.toml"), "-o",
                                        str(folder / "out-cli"), "-q"])
     assert result.exit_code == 0, result.output
-    lib, cli, base, merged = (_state(folder / n) for n in ("out-lib", "out-cli", "llama2", "merged"))
-    orca = _state(folder / "orca")
+    lib, cli, base, merged = (read_state(folder / n) for n in ("out-lib", "out-cli", "llama2", "merged"))
+    orca = read_state(folder / "orca")
     for key in lib:
         assert torch.equal(lib[key], cli[key]), key
         expected = orca[key].double() + merged[key].double() - base[key].double()  # base + both deltas

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import math
 import shutil
 from pathlib import Path
 
@@ -14,6 +13,7 @@ from mergekit_dpt.errors import ParameterError
 from mergekit_dpt.io import open_checkpoint
 from mergekit_dpt.merge.recipes import explain, load_recipe, parse_mergekit_yaml, write_recipe
 from mergekit_dpt.merge.recipes.settings import depth, evaluate
+from tests.merge.mergehelpers import read_state, slerp64
 
 EXAMPLES = Path(__file__).parent / "mergekit_examples"
 
@@ -77,18 +77,6 @@ def _run(models: Path, fixture: str, monkeypatch: pytest.MonkeyPatch) -> tuple[d
         return {k: ckpt.get_tensor(k) for k in ckpt.keys()}, out
 
 
-def _state(folder: Path) -> dict[str, torch.Tensor]:
-    with open_checkpoint(folder) as ckpt:
-        return {k: ckpt.get_tensor(k) for k in ckpt.keys()}
-
-
-def _slerp64(t: float, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    a64, b64 = a.double().reshape(-1), b.double().reshape(-1)
-    cos = float(a64 @ b64 / (a64.norm() * b64.norm()))
-    if abs(cos) > 0.9995:
-        return ((1 - t) * a64 + t * b64).reshape(a.shape)
-    omega = math.acos(cos)
-    return ((math.sin((1 - t) * omega) * a64 + math.sin(t * omega) * b64) / math.sin(omega)).reshape(a.shape)
 
 
 def _gradient_t(name: str) -> float:
@@ -106,16 +94,16 @@ def _gradient_t(name: str) -> float:
 
 def test_gradient_slerp_example_matches_the_closed_form(models: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     out, _ = _run(models, "gradient-slerp.yml", monkeypatch)
-    orca, platypus = _state(models / "orca"), _state(models / "platypus")
+    orca, platypus = read_state(models / "orca"), read_state(models / "platypus")
     assert set(out) == set(orca)
     for key in orca:
-        expected = _slerp64(_gradient_t(key), orca[key], platypus[key]).float()
+        expected = slerp64(_gradient_t(key), orca[key], platypus[key]).float()
         assert torch.allclose(out[key], expected, atol=1e-6, rtol=0), key
 
 
 def test_passthrough_stacks_layer_ranges(models: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     out, folder = _run(models, "orcamini-platy-44layer.yml", monkeypatch)
-    orca, platypus = _state(models / "orca"), _state(models / "platypus")
+    orca, platypus = read_state(models / "orca"), read_state(models / "platypus")
     assert json.loads((folder / "config.json").read_text())["num_hidden_layers"] == 8
     assert torch.equal(out["model.embed_tokens.weight"], orca["model.embed_tokens.weight"])
     for key in ("model.norm.weight", "lm_head.weight"):  # after the layers: the last slice's model
@@ -164,8 +152,8 @@ def _ties_reference(base: torch.Tensor, fts: list[torch.Tensor], weights: list[f
 
 def test_ties_example_with_gradients_and_a_filtered_weight(models: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     out, _ = _run(models, "ties.yml", monkeypatch)
-    base = _state(models / "llama2")
-    fts = [_state(models / m) for m in ("orca", "platypus", "wizardmath")]
+    base = read_state(models / "llama2")
+    fts = [read_state(models / m) for m in ("orca", "platypus", "wizardmath")]
     for key in base:
         parts = key.split(".")
         t = int(parts[parts.index("layers") + 1]) / 5 if "layers" in parts else 0.0
@@ -230,7 +218,7 @@ def test_gpt2_names_passthrough_renumbers_layers(tmp_path: Path, monkeypatch: py
                                     "  - sources:\n    - model: a.safetensors\n      layer_range: [0, 2]\n"
                                     "  - sources:\n    - model: b.safetensors\n      layer_range: [1, 3]\n")
     write_recipe(load_recipe("p.yml"), "out.safetensors")
-    out = _state(tmp_path / "out.safetensors")
+    out = read_state(tmp_path / "out.safetensors")
     assert [float(out[f"transformer.h.{i}.attn.c_attn.weight"][0, 0]) for i in range(4)] == [10, 11, 21, 22]
     assert float(out["transformer.wte.weight"][0, 0]) == 1 and float(out["transformer.ln_f.weight"][0]) == 2
 

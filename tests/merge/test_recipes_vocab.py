@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import math
 import shutil
 from pathlib import Path
 
@@ -14,6 +13,7 @@ from mergekit_dpt.errors import ParameterError
 from mergekit_dpt.io import open_checkpoint
 from mergekit_dpt.merge.recipes import load_recipe, write_recipe
 from mergekit_dpt.provenance import read_provenance
+from tests.merge.mergehelpers import read_state, slerp64
 
 EXAMPLES = Path(__file__).parent / "mergekit_examples"
 VOCAB = ("model.embed_tokens.weight", "lm_head.weight")
@@ -29,10 +29,6 @@ def models(tmp_path_factory: pytest.TempPathFactory) -> Path:
     build_models(folder, ("llama2", "orca", "chatml", "hermes", "phi2-a", "phi2-b"))
     return folder
 
-
-def _state(path: Path) -> dict[str, torch.Tensor]:
-    with open_checkpoint(path) as ckpt:
-        return {k: ckpt.get_tensor(k) for k in ckpt.keys()}
 
 
 def _vocab(folder: Path) -> dict[str, int]:
@@ -50,13 +46,13 @@ def _run(models: Path, fixture: str, monkeypatch: pytest.MonkeyPatch) -> Path:
 
 def _row(models: Path, model: str, key: str, token: str) -> torch.Tensor | None:
     vocab = _vocab(models / model)
-    return _state(models / model)[key][vocab[token]].double() if token in vocab else None
+    return read_state(models / model)[key][vocab[token]].double() if token in vocab else None
 
 
 def test_tokenizer_source_base_takes_the_base_row_for_missing_tokens(models: Path,
                                                                       monkeypatch: pytest.MonkeyPatch) -> None:
     out = _run(models, "tokenizer-base.yml", monkeypatch)
-    merged = _state(out)
+    merged = read_state(out)
     out_vocab = _vocab(models / "llama2")
     assert json.loads((out / "config.json").read_text())["vocab_size"] == len(out_vocab)
     assert _vocab(out) == out_vocab
@@ -75,7 +71,7 @@ def test_tokenizer_source_base_takes_the_base_row_for_missing_tokens(models: Pat
 
 def test_tokenizer_source_model_maps_rows_by_token(models: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     out = _run(models, "tokenizer-model.yml", monkeypatch)
-    merged = _state(out)
+    merged = read_state(out)
     out_vocab = _vocab(models / "chatml")
     assert _vocab(out) == out_vocab and merged["lm_head.weight"].shape[0] == len(out_vocab)
     weights = {"orca": 0.5, "chatml": 0.3, "hermes": 0.2}
@@ -89,7 +85,7 @@ def test_tokenizer_source_model_maps_rows_by_token(models: Path, monkeypatch: py
                 fill = sum(holders, torch.zeros_like(holders[0])) / len(holders)  # no base: the mean
             expected = sum(w * (rows[m] if rows[m] is not None else fill) for m, w in weights.items())
             assert torch.allclose(merged[key][i].double(), expected, atol=1e-6, rtol=0), (key, token)
-    assert not torch.equal(merged["model.layers.0.mlp.up_proj.weight"], _state(models / "orca")[
+    assert not torch.equal(merged["model.layers.0.mlp.up_proj.weight"], read_state(models / "orca")[
         "model.layers.0.mlp.up_proj.weight"])
 
 
@@ -108,14 +104,6 @@ def test_tokenizer_source_union_is_refused(models: Path, monkeypatch: pytest.Mon
     with pytest.raises(ParameterError, match=r"u\.yml: tokenizer_source: union"):
         load_recipe("u.yml")
 
-
-def _slerp64(t: float, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    a64, b64 = a.double().reshape(-1), b.double().reshape(-1)
-    cos = float(a64 @ b64 / (a64.norm() * b64.norm()))
-    if abs(cos) > 0.9995:
-        return ((1 - t) * a64 + t * b64).reshape(a.shape)
-    omega = math.acos(cos)
-    return ((math.sin((1 - t) * omega) * a64 + math.sin(t * omega) * b64) / math.sin(omega)).reshape(a.shape)
 
 
 def _grad(anchors: list[float], t: float) -> float:
@@ -136,11 +124,11 @@ def _phi_t(name: str) -> float:
 
 
 def test_phi2_slerp_with_slices_and_phi_names(models: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    out = _state(_run(models, "phi2-slerp.yml", monkeypatch))
-    a, b = _state(models / "phi2-a"), _state(models / "phi2-b")
+    out = read_state(_run(models, "phi2-slerp.yml", monkeypatch))
+    a, b = read_state(models / "phi2-a"), read_state(models / "phi2-b")
     assert set(out) == set(a) and "lm_head.bias" in out and "model.layers.5.mlp.fc2.bias" in out
     for key in a:
-        expected = _slerp64(_phi_t(key), a[key], b[key]).float()
+        expected = slerp64(_phi_t(key), a[key], b[key]).float()
         assert torch.allclose(out[key], expected, atol=1e-6, rtol=0), key
 
 
@@ -157,7 +145,7 @@ def test_provenance_records_every_parameter_group(models: Path, monkeypatch: pyt
     assert recipe["document"]["parameters"]["t"][2] == {"filter": "fc2", "value": [0.8, 0.2]}
     assert set(recipe["models"]) == {"phi2-a", "phi2-b"} and all(m["fingerprint"] for m in recipe["models"].values())
     by_tensor = {name: g["parameters"]["t"] for g in recipe["groups"] for name in g["tensors"]}
-    assert set(by_tensor) == set(_state(out))  # every merged tensor in exactly one group
+    assert set(by_tensor) == set(read_state(out))  # every merged tensor in exactly one group
     for name, t in by_tensor.items():
         assert t == pytest.approx(_phi_t(name), abs=1e-12), name
     assert "t" not in record["parameters"]  # it varies: only the shared values stay at the top level

@@ -200,3 +200,32 @@ class RenamedStore:
 
     def fingerprint(self) -> str | None:
         return None
+
+
+@dataclass
+class Layout:
+    """A config's output tensors, with the opened model checkpoints (headers only until read)."""
+
+    config: MergekitConfig
+    stores: dict[str, Any]
+    slices: list[Slice]
+    planned: list[Planned]
+    tasks: list[str]  # the models that are inputs (besides the base), in order
+    vocabulary: Any = None  # tokenizer_source: a recipes.vocab.Vocabulary (rows re-indexed by token)
+
+    def close(self) -> None:
+        for store in self.stores.values():
+            store.close()
+
+    def by_name(self) -> dict[str, Planned]:
+        return {p.name: p for p in self.planned}
+
+    def mergekit_values(self, p: Planned) -> tuple[dict[str, Any], list[tuple[str, dict[str, Any]]]]:
+        """mergekit's evaluated parameters of one output tensor: the merge's, and each input model's."""
+        config, slice_ = self.config, self.slices[p.slice]
+        names = dict(p.sources)
+        merge = {n: config.value(n, None, p.name, p.t, slice_) for n in config.rule.merge}
+        models = [p.sources[0][0]] if config.method == "passthrough" else self.tasks
+        per_model = [(m, {n: config.value(n, m, names[m], p.t, slice_) for n in config.rule.per_model})
+                     for m in models]
+        return merge, per_model

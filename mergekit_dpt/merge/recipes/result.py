@@ -20,8 +20,8 @@ from mergekit_dpt.merge.recipes.common import Recipe
 from mergekit_dpt.merge.recipes.models import identity, model_path
 
 if TYPE_CHECKING:
+    from mergekit_dpt.merge.recipes.layout import Layout
     from mergekit_dpt.merge.recipes.mergekit_config import MergekitConfig
-    from mergekit_dpt.merge.recipes.run import Layout
 
 TOKENIZER_FILES = ("tokenizer.json", "tokenizer_config.json", "tokenizer.model", "special_tokens_map.json",
                    "vocab.json", "merges.txt", "added_tokens.json")

@@ -10,46 +10,16 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from mergekit_dpt.errors import ParameterError
 from mergekit_dpt.merge.api import MergeResult
 from mergekit_dpt.merge.recipes.common import Recipe
-from mergekit_dpt.merge.recipes.layout import Planned, RenamedStore, normalized_slices, num_layers, plan_tensors
+from mergekit_dpt.merge.recipes.layout import Layout, Planned, RenamedStore, normalized_slices, num_layers, plan_tensors
 from mergekit_dpt.merge.recipes.mergekit_config import MergekitConfig, Slice, translate
 from mergekit_dpt.merge.recipes.models import model_path, open_model
 from mergekit_dpt.merge.recipes.result import RecipeResult
-
-
-@dataclass
-class Layout:
-    """A config's output tensors, with the opened model checkpoints (headers only until read)."""
-
-    config: MergekitConfig
-    stores: dict[str, Any]
-    slices: list[Slice]
-    planned: list[Planned]
-    tasks: list[str]  # the models that are inputs (besides the base), in order
-    vocabulary: Any = None  # tokenizer_source: a recipes.vocab.Vocabulary (rows re-indexed by token)
-
-    def close(self) -> None:
-        for store in self.stores.values():
-            store.close()
-
-    def by_name(self) -> dict[str, Planned]:
-        return {p.name: p for p in self.planned}
-
-    def mergekit_values(self, p: Planned) -> tuple[dict[str, Any], list[tuple[str, dict[str, Any]]]]:
-        """mergekit's evaluated parameters of one output tensor: the merge's, and each input model's."""
-        config, slice_ = self.config, self.slices[p.slice]
-        names = dict(p.sources)
-        merge = {n: config.value(n, None, p.name, p.t, slice_) for n in config.rule.merge}
-        models = [p.sources[0][0]] if config.method == "passthrough" else self.tasks
-        per_model = [(m, {n: config.value(n, m, names[m], p.t, slice_) for n in config.rule.per_model})
-                     for m in models]
-        return merge, per_model
 
 
 def open_layout(config: MergekitConfig) -> Layout:
