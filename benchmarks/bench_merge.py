@@ -214,8 +214,8 @@ def run_size(args: argparse.Namespace, label: str, size: dict[str, int], seen: d
 def _compared(name: str, skipped: dict[str, str]) -> bool:
     """Whether the output of ``name`` is compared entry by entry at the end (the 1.1B model's outputs are
     4.4 GB each: the others are removed as soon as they are timed)."""
-    pairs = [(ours, peer) for ours, peer in PAIRS.items() if ours not in RANDOM]
-    return any(name in pair and not ({ours, peer} & set(skipped)) for pair in pairs for ours, peer in [pair])
+    return any(name in (ours, peer) and ours not in skipped and peer not in skipped
+               for ours, peer in PAIRS.items() if ours not in RANDOM)
 
 
 def equalities(runs: list[Contestant], skipped: dict[str, str], base: Path, fts: list[Path]) -> dict[str, Any]:

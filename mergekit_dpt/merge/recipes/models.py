@@ -44,10 +44,9 @@ def open_model(ref: str, adapter: str | None = None) -> Any:
 
 def identity(store: Any) -> dict[str, Any]:
     """For provenance records: the path and content fingerprint of an opened model (and its adapter)."""
-    from mergekit_dpt.taskvector.adapted import AdaptedModel
+    from mergekit_dpt.taskvector.adapted import AdaptedStore
 
     found: dict[str, Any] = {"path": str(store.path), "fingerprint": store.fingerprint()}
-    model = getattr(store, "model", None)
-    if isinstance(model, AdaptedModel):
-        found.update(model=model.base, adapter=model.adapter)
+    if isinstance(store, AdaptedStore):
+        found.update(model=store.model.base, adapter=store.model.adapter)
     return found
