@@ -43,10 +43,13 @@ With two threads on that oversubscribed machine every parallel kernel waits for 
 (a plain step took 4.4 s instead of 0.66 s), so thread-count comparisons need a quiet machine.
 
 FSDP2 (``sharding="fsdp"``) against data parallel, two CPU processes (gloo), one global batch split
-over the ranks; and the trainer's resident state per rank (parameters, gradients, masks, Theta_0
+over the ranks (``--fsdp-compare``: both trainers built in one launch, their steps interleaved, the
+median of the paired step ratios, FSDP2's communication share from torch.profiler over two steps;
+``--keep-unsharded`` for ``FSDP(reshard_after_forward=False)``); and the trainer's resident state
+per rank (parameters, gradients, masks, Theta_0
 anchors, optimiser state: local shards, counted tensor by tensor) for world 1 against world 2:
 
-    python benchmarks/bench_dpt.py --fsdp-compare --steps 16 --threads 1       # step time, fsdp / ddp
+    python benchmarks/bench_dpt.py --fsdp-compare --steps 16 --threads 1       # step time, fsdp / ddp, 2 launches
     MALLOC_MMAP_THRESHOLD_=65536 python benchmarks/bench_dpt.py --fsdp-memory --d-model 512 --layers 16 \
         --steps 4 --batch 4 --seq 16 --threads 1                                 # 51M parameters
 
@@ -63,11 +66,8 @@ import copy
 import functools
 import json
 import os
-import resource
 import statistics
-import subprocess
 import sys
-import tempfile
 import time
 from collections.abc import Callable
 from typing import Any
@@ -216,134 +216,6 @@ def summarise(
     }
 
 
-# FSDP2 vs data parallel ------------------------------------------------------------------------------
-def worker(args: argparse.Namespace) -> None:
-    """One rank of a ``--worker`` run (under torchrun, or alone as a world of one); rank 0 prints JSON."""
-    import torch.distributed as dist
-
-    from mergekit_dpt.dpt import distributed as ddp
-    from mergekit_dpt.dpt import init_from_env
-
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    if not init_from_env("gloo"):
-        store = dist.FileStore(os.path.join(tempfile.mkdtemp(prefix="bench_dpt_"), "store"), 1)
-        dist.init_process_group("gloo", store=store, rank=0, world_size=1)
-    rank, world = dist.get_rank(), dist.get_world_size()
-    torch.manual_seed(0)
-    model = TinyLM(args.vocab, args.d_model, args.layers, args.seq)
-    params = sum(p.numel() for p in model.parameters())
-    local = args.batch // world
-    batches = [(t[rank * local : (rank + 1) * local], y[rank * local : (rank + 1) * local])
-               for t, y in make_batches(args.steps, args.batch, args.seq, args.vocab, seed=1)]
-    share = 0.5 * max(1, args.steps // 2) / args.virtual_growth_steps
-    trainer = DPTTrainer(model, {"lm": lm_loss, "reg": reg_loss}, scope=r"^(embed|pos|encoder)",
-                         allocation={"lm": share, "reg": share}, lr=1e-4, progress=False, sharding=args.worker)
-    del model  # the trainer keeps no reference to it: a user of a big model drops it here
-    comm = [0.0]
-    _time_collectives(trainer, ddp, comm)
-    steps: list[float] = []
-    last, rss = [time.perf_counter()], [0.0]
-
-    def on_step(info: StepInfo) -> None:
-        now = time.perf_counter()
-        steps.append(now - last[0])
-        last[0] = now
-        rss[0] = _peak_rss_mib()  # before result() gathers
-
-    built = _peak_rss_mib()
-    result = trainer.fit(batches, epochs=1, on_step=on_step)
-    after_result = _peak_rss_mib()
-    with tempfile.TemporaryDirectory(prefix="bench_dpt_save_") as folder:
-        result.save(folder)
-        saved = _peak_rss_mib()
-    report = {"rank": rank, "state_mib": _state_bytes(trainer) / 2**20, "peak_rss_built_mib": built,
-              "peak_rss_training_mib": rss[0], "peak_rss_result_mib": after_result, "peak_rss_mib": saved,
-              "median_step_s": statistics.median(steps[2:] or steps), "dpt_collectives_s": comm[0] / len(steps)}
-    every = ddp.gather_objects(report)
-    if rank == 0:
-        print(json.dumps({"sharding": args.worker, "world": world, "threads": torch.get_num_threads(),
-                          "params": params, "ranks": every}))
-    dist.destroy_process_group()
-
-
-def _peak_rss_mib() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-
-
-def _time_collectives(trainer: DPTTrainer, ddp: Any, total: list[float]) -> None:
-    """Time DPT's own collectives: the gradient all-reduce (data parallel) or the selection (FSDP:
-    histogram all-reduces and the local passes). FSDP's all-gathers and reduce-scatters happen inside
-    forward and backward and are not separated."""
-    def timed(fn: Callable[..., Any]) -> Callable[..., Any]:
-        def wrapper(*a: Any, **k: Any) -> Any:
-            start = time.perf_counter()
-            try:
-                return fn(*a, **k)
-            finally:
-                total[0] += time.perf_counter() - start
-        return wrapper
-
-    ddp.average_gradients = timed(ddp.average_gradients)
-    trainer.allocator.select = timed(trainer.allocator.select)  # type: ignore[method-assign]
-
-
-def _state_bytes(trainer: DPTTrainer) -> int:
-    """Resident trainer state on this rank: parameters, gradients, optimiser state (local shards),
-    masks, the union of masks and the Theta_0 anchors."""
-    from mergekit_dpt.dpt.sharding import local
-
-    def nbytes(t: Any) -> int:
-        return local(t).numel() * local(t).element_size() if isinstance(t, torch.Tensor) else 0
-
-    size = sum(nbytes(a) for a in trainer.anchors.values()) + sum(nbytes(a) for a in trainer.masks.assigned.values())
-    for task, c in trainer.copies.items():
-        size += sum(nbytes(p) + nbytes(p.grad) for p in c.module.parameters())
-        size += sum(nbytes(v) for state in c.optimizer.state.values() for v in state.values())
-        size += sum(nbytes(m) for m in trainer.masks.masks[task].values())
-    return size
-
-
-def launch(args: argparse.Namespace, sharding: str, world: int) -> dict[str, Any]:
-    flags = ["--worker", sharding, "--steps", str(args.steps), "--batch", str(args.batch), "--seq", str(args.seq),
-             "--d-model", str(args.d_model), "--layers", str(args.layers), "--vocab", str(args.vocab),
-             "--threads", str(args.threads), "--virtual-growth-steps", str(args.virtual_growth_steps)]
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={world}", __file__, *flags]
-    env = {**os.environ, "OMP_NUM_THREADS": str(args.threads or 1), "GLOO_SOCKET_IFNAME": "lo"}
-    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, check=False)
-    if proc.returncode != 0:
-        raise RuntimeError(f"{' '.join(cmd)} failed:\n{proc.stderr[-4000:]}")
-    return dict(json.loads(proc.stdout.strip().splitlines()[-1]))
-
-
-def fsdp_compare(args: argparse.Namespace, reps: int = 2) -> dict[str, Any]:
-    """Step time of FSDP2 and data-parallel DPT, two processes each, runs interleaved."""
-    runs: dict[str, list[dict[str, Any]]] = {"none": [], "fsdp": []}
-    for _ in range(reps):
-        for sharding in runs:
-            runs[sharding].append(launch(args, sharding, 2))
-    step = {s: statistics.median(r["ranks"][0]["median_step_s"] for r in rs) for s, rs in runs.items()}
-    comm = {s: statistics.median(r["ranks"][0]["dpt_collectives_s"] for r in rs) for s, rs in runs.items()}
-    return {"params": runs["none"][0]["params"], "global_batch": args.batch, "median_step_s": step,
-            "dpt_collectives_s_per_step": comm, "ratio_fsdp_over_ddp": step["fsdp"] / step["none"], "runs": runs}
-
-
-def fsdp_memory(args: argparse.Namespace) -> dict[str, Any]:
-    """Resident trainer state per rank: world 1 (unsharded, and FSDP of one rank) against FSDP world 2."""
-    one, fsdp1, fsdp2 = launch(args, "none", 1), launch(args, "fsdp", 1), launch(args, "fsdp", 2)
-    per_rank = max(r["state_mib"] for r in fsdp2["ranks"])
-    return {"params": one["params"], "state_mib_world1": one["ranks"][0]["state_mib"],
-            "state_mib_fsdp_world1": fsdp1["ranks"][0]["state_mib"], "state_mib_fsdp_world2_per_rank": per_rank,
-            "ratio_world2_over_world1": per_rank / one["ranks"][0]["state_mib"],
-            "peak_rss_mib": {k: {"world1": one["ranks"][0][f"peak_rss_{k}mib"],
-                                 "fsdp_world2": [r[f"peak_rss_{k}mib"] for r in fsdp2["ranks"]]}
-                             for k in ("built_", "training_", "result_", "")},
-            "ratio_peak_rss_training": max(r["peak_rss_training_mib"] for r in fsdp2["ranks"])
-            / one["ranks"][0]["peak_rss_training_mib"],
-            "ratio_peak_rss_after_save": max(r["peak_rss_mib"] for r in fsdp2["ranks"])
-            / one["ranks"][0]["peak_rss_mib"]}
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--d-model", type=int, default=256)
@@ -359,12 +231,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", default=None, help="also write the result to this file")
     parser.add_argument("--fsdp-compare", action="store_true", help="FSDP2 vs data-parallel step, 2 processes")
     parser.add_argument("--fsdp-memory", action="store_true", help="trainer state per rank, world 1 vs 2")
-    parser.add_argument("--worker", choices=("none", "fsdp"), help=argparse.SUPPRESS)
+    parser.add_argument("--keep-unsharded", action="store_true",
+                        help="--fsdp-compare with FSDP(reshard_after_forward=False)")
+    parser.add_argument("--worker", choices=("none", "fsdp", "compare"), help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    if args.worker or args.fsdp_compare or args.fsdp_memory:
+        sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+        import bench_dpt_fsdp as fsdp
     if args.worker:
-        worker(args)
+        (fsdp.compare_worker if args.worker == "compare" else fsdp.worker)(args)
         return 0
-    result = fsdp_compare(args) if args.fsdp_compare else fsdp_memory(args) if args.fsdp_memory else run(args)
+    result = fsdp.fsdp_compare(args) if args.fsdp_compare else fsdp.fsdp_memory(args) if args.fsdp_memory else run(args)
     text = json.dumps(result, indent=2)
     print(text)
     if args.json:

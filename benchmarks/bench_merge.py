@@ -18,6 +18,10 @@ reported, with each child's peak RSS from ``wait4``):
 A peer runs on a size only if its peak RSS, scaled from the smallest size it ran on, fits in
 ``--peer-memory-gib`` and in the memory available now; otherwise it is recorded as not run, with the
 estimate. Outputs are compared entry by entry with ours (max abs difference, entries beyond 1e-6).
+Engine variants (the same merge with one feature switched off, same bytes) run as ``NAME_seq``
+(``MERGEKIT_DPT_PIPELINE=0``), ``NAME_wb`` / ``NAME_wbsync`` (write-back while writing, by
+``posix_fadvise`` / ``fdatasync`` every 64 MiB), ``NAME_whole`` (large
+tensors merged whole) and ``ties_twopass`` (the majority sign in a pass of its own).
 Prints one markdown table per size (ratios to the floor and to the peers) and writes ``--json``::
 
     python benchmarks/bench_merge.py --work /tmp/bench --json /tmp/bench/merge.json
@@ -50,6 +54,13 @@ SINGLE = ["linear", "task_arithmetic", "ties_yaml", "dare_yaml", "breadcrumbs", 
 MODEL_WIDE = ["sparse", "ties", "localize_stitch", "consensus"]
 PEERS = ["mergekit_ta", "mergekit_ties", "mergekit_dare", "fusionbench_ties"]
 SEQUENTIAL = ["linear", "ties_yaml", "sparse"]  # also run with MERGEKIT_DPT_PIPELINE=0 (name_seq)
+VARIANTS = {  # the same merge with one engine feature switched off (same bytes): what the feature gains
+    "_seq": ({"MERGEKIT_DPT_PIPELINE": "0"}, SEQUENTIAL),
+    "_wb": ({"MERGEKIT_DPT_WRITEBACK": "fadvise"}, ["linear", "task_arithmetic"]),  # write-back while writing
+    "_wbsync": ({"MERGEKIT_DPT_WRITEBACK": "fdatasync"}, ["linear", "task_arithmetic"]),
+    "_whole": ({"MERGEKIT_DPT_PIECES": "0"}, ["linear", "ties"]),  # large tensors merged whole
+    "_twopass": ({"MERGEKIT_DPT_FOLD": "0"}, ["ties"]),  # the majority sign in a pass of its own
+}
 STARTUP = ["import_torch", "mergekit_import", "help", "start"]
 PAIRS = {"task_arithmetic": "mergekit_ta", "ties_yaml": "mergekit_ties", "dare_yaml": "mergekit_dare",
          "ties": "fusionbench_ties"}  # ours -> its peer with the same semantics
@@ -103,9 +114,10 @@ def contestants(args: argparse.Namespace, root: Path, out: Path, tiny: Path) -> 
         via_recipe = extra[0] == "--recipe"
         cmd = [*dpt, *extra, "-o", str(out / name)] if via_recipe else [*dpt, *extra, *inputs, "-o", str(out / name)]
         runs.append(Contestant(name, cmd, out / name, "single" if name in SINGLE else "model_wide"))
-        if name in SEQUENTIAL:  # the same merge with the pipeline off: what the pipeline gains
-            runs.append(Contestant(f"{name}_seq", [*cmd[:-1], str(out / f"{name}_seq")], out / f"{name}_seq",
-                                   "sequential", env={"MERGEKIT_DPT_PIPELINE": "0"}))
+        for suffix, (env, methods) in VARIANTS.items():
+            if name in methods:
+                variant = f"{name}{suffix}"
+                runs.append(Contestant(variant, [*cmd[:-1], str(out / variant)], out / variant, "sequential", env=env))
     mk = args.mergekit_venv / "bin"
     runs.append(Contestant("mergekit_import", [str(mk / "python"), "-c", "import mergekit.merge"], family="startup"))
     for name, recipe in (("mergekit_ta", "task_arithmetic"), ("mergekit_ties", "ties"), ("mergekit_dare", "dare_ties")):

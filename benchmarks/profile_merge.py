@@ -68,11 +68,13 @@ def instrumented(timers: StageTimers) -> Iterator[None]:
     from mergekit_dpt.io import writer
     from mergekit_dpt.merge import engine, reading
 
-    targets = [(reading.InputSet, "fetch", "read"), (reading.InputSet, "read_base", "read"),
+    targets = [(reading.InputSet, "fetch", "read"), (reading.InputSet, "fetch_range", "read"),
+               (reading.InputSet, "read_base", "read"),
                (reading.InputSet, "read_delta", "read"), (reading.InputSet, "read_copy", "read"),
                (reading.InputSet, "sample_delta", "read"), (engine.TensorMerger, "merge", "compute"),
                (engine.TensorMerger, "majority_contribution", "compute"),
                (engine.TensorMerger, "copy", "compute"), (writer.CheckpointWriter, "write", "write"),
+               (writer.CheckpointWriter, "write_part", "write"), (writer.CheckpointWriter, "patch", "write"),
                (writer.CheckpointWriter, "__exit__", "write (fsync, commit)")]
     saved = [(cls, name, getattr(cls, name)) for cls, name, _ in targets]
     stats_fn = engine.compute_statistics

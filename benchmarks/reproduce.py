@@ -379,11 +379,16 @@ def both_panels(s: dict[str, Any]) -> dict[str, dict[str, list[tuple[float, floa
     return panels
 
 
-def alignment_table(per_fold: dict[str, list[dict[str, float]]]) -> str:
+def alignment_table(per_fold: dict[str, list[dict[str, Any]]]) -> str:
     import statistics
 
-    def cell(values: list[float]) -> str:
-        return f"{statistics.fmean(values):.3f} ± {statistics.stdev(values) if len(values) > 1 else 0.0:.3f}"
+    def cell(values: list[float | None]) -> str:
+        known = [v for v in values if v is not None]
+        if not known:  # a fine-tune that kept the pretrained weights has no direction: no cosine
+            return "undefined (a zero task vector)"
+        spread = statistics.stdev(known) if len(known) > 1 else 0.0
+        missing = f" ({len(values) - len(known)} seed(s) with a zero task vector)" if len(known) < len(values) else ""
+        return f"{statistics.fmean(known):.3f} ± {spread:.3f}{missing}"
 
     body = [[fold, cell([r["cosine"] for r in rows]), cell([r["plan_norm"] for r in rows]),
              cell([r["pred_norm"] for r in rows]), f"{rows[0]['coordinates']:,}"] for fold, rows in per_fold.items()]

@@ -21,6 +21,7 @@ from mergekit_dpt.analysis.overlap import (
     thresholds_for,
 )
 from mergekit_dpt.analysis.report import AnalysisReport
+from mergekit_dpt.analysis.single import single_counts
 from mergekit_dpt.checks import check_choice
 from mergekit_dpt.devices import parse_device
 from mergekit_dpt.errors import ParameterError, split_items
@@ -80,9 +81,10 @@ def analyze(
 
     Returns an :class:`~mergekit_dpt.analysis.report.AnalysisReport` with Overlap(K) for every K,
     per-group category counts, pairwise overlaps with sign agreement, and cosine similarities.
-    ``method``: ``"auto"`` (two streaming passes when the threshold buckets are small, else three),
-    ``"fused"`` or ``"three_pass"`` (the results are identical). A coordinate a task left at exactly
-    zero is never active unless ``count_zeros`` (so a mask may hold fewer than k coordinates when K
+    ``method``: ``"auto"`` (for two large float32 task vectors one read of every input after a small
+    sample, :mod:`mergekit_dpt.analysis.single`; else two streaming passes when the threshold buckets
+    are small, else three), ``"fused"`` or ``"three_pass"`` (the results are identical). A coordinate a
+    task left at exactly zero is never active unless ``count_zeros`` (so a mask may hold fewer than k coordinates when K
     exceeds the task's non-zero share, as for DPT materials). ``options``: the input options as one
     :class:`~mergekit_dpt.taskvector.options.InputOptions` (as the CLI builds it), instead of the keywords.
     ``device``: where the keys, masks and histograms are computed, ``cpu`` (default), ``cuda`` or
@@ -140,11 +142,15 @@ def analyze(
 def _count(sources: Sequence[ChunkedSource], pieces: Sequence[Piece], group_of: dict[str, str],
            scope_of: dict[str, int], scope: str, method: str, percents: Sequence[float], rule: TieRule,
            progress: Progress | None, count_zeros: bool, finite: bool) -> tuple[_Counts, _Thresholds]:
-    """Counts and thresholds over the pieces: two passes when the threshold buckets are small, else three."""
+    """Counts and thresholds over the pieces: one read when a sample brackets every threshold (two large
+    task vectors), else two passes when the threshold buckets are small, else three."""
     labels = [p.label for p in pieces]
     sizes = scope_sizes(sources[0], scope_of)
     fused = None
-    if scope != "tensor" and method in ("auto", "fused"):
+    if scope != "tensor" and method == "auto":
+        fused = single_counts(sources, labels, group_of, scope_of, sizes, percents, rule, progress, count_zeros,
+                              finite)
+    if fused is None and scope != "tensor" and method in ("auto", "fused"):
         fused = fused_counts(sources, labels, group_of, scope_of, sizes, percents, rule, progress, count_zeros,
                              finite=finite)
     if fused is None and method == "fused":

@@ -39,7 +39,8 @@ def demo(quick: bool, out: Path, work: Path | None, seed: int, device: str, thre
     evaluate and analyse skill conflicts on the simulator; print a table like the paper's, draw
     tradeoff.png and say in three sentences what the run showed.
 
-    The simulator's "robot" preset: the robot has a controller of its own and people give it way.
+    The simulator's "robot" preset: a service robot patrols a circular route by pure pursuit and stops
+    for people ahead (its future curves, unlike a pedestrian's), and most people give it way.
     Fine-tunes and DPT materials keep their best validation epoch (or the pretrained weights). The sizes
     are StudyConfig's "default" and "quick" modes (mergekit_dpt.study.config); benchmarks/reproduce.py
     runs the same study on ETH/UCY. With --jobs 2 the fine-tunes, DPT, PCGrad and CAGrad run in two

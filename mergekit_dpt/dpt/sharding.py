@@ -14,7 +14,10 @@ Layout. FSDP2 shards every parameter on dim 0 like ``torch.chunk``: rank r holds
 its local shard is the contiguous flat range ``[start, start + numel)`` of the unsharded parameter,
 ``start = r * c * prod(shape[1:])``. The global position order of the exact top-K (parameter, then
 flat index of the unsharded tensor) is therefore (parameter, rank, local index), the same for every
-world size; :func:`mergekit_dpt.select.sharded_topk` selects in it from all-reduced histograms.
+world size; :func:`mergekit_dpt.select.sharded_topk` selects in it: from the few candidates at or
+above the request stream's hint (two small all-gathers; the hint follows the threshold from step to
+step, as in the single-process allocator), else from all-reduced histograms. Both run on the local
+shards where they live (no host copy of a gradient or mask).
 
 Mixed precision: ``FSDP(mixed_precision=MixedPrecisionPolicy(param_dtype=torch.bfloat16,
 reduce_dtype=torch.float32))`` computes forward and backward in bf16 while the sharded parameters,
@@ -63,7 +66,14 @@ class FSDP:
     the transformer blocks); the root is always wrapped. ``mesh``: a 1-D ``DeviceMesh`` over every
     rank (default: one on the copies' device type). ``mixed_precision``: an FSDP2
     ``MixedPrecisionPolicy`` (see the module docstring). ``reshard_after_forward``: passed to
-    ``fully_shard`` for the blocks (the root keeps its parameters unsharded until backward).
+    ``fully_shard`` for the blocks, except the last one in module order, which the backward pass
+    needs first: it and the root keep their parameters unsharded until backward (freeing them only
+    to all-gather them again at once would be one more all-gather per step and copy). True (the
+    default) frees every other block's parameters after its forward and all-gathers them again in
+    backward: peak memory of about one block's unsharded parameters on top of the shards. False
+    keeps them from forward to backward (one all-gather per block and step instead of two, as
+    ZeRO-2 does): faster, most of all over slow links (gloo), at a peak of one whole copy's
+    unsharded parameters (only one task copy runs forward and backward at a time).
     """
 
     wrap: WrapPolicy | None = None
@@ -117,8 +127,12 @@ def shard_module(module: nn.Module, options: FSDP, device: torch.device | None =
         units = block_policy(module)
     else:
         units = [n for n, m in modules.items() if n and options.wrap(n, m)]
+    order = {name: i for i, name in enumerate(modules)}
+    last = max((n for n in units if not any(n.startswith(u + ".") for u in units)), key=order.__getitem__,
+               default=None)  # the last outermost unit in module order: backward starts there
     for name in sorted(units, key=lambda n: -n.count(".")):
-        fully_shard(modules[name], **kwargs)
+        fully_shard(modules[name], **{**kwargs, "reshard_after_forward": kwargs["reshard_after_forward"]
+                                      and name != last})
     fully_shard(module, **{**kwargs, "reshard_after_forward": False})  # root: unsharded until backward
     return module
 
@@ -186,12 +200,14 @@ def collective(device: torch.device) -> Collective:
 
 class ShardedAllocator:
     """The trainer's allocator over local shards: the same ``select`` as ``TopKAllocator`` (exact
-    top-k, ties by global position), answered by :func:`mergekit_dpt.select.sharded_topk`."""
+    top-k, ties by global position), answered by :func:`mergekit_dpt.select.sharded_topk`: first its
+    hinted gather (one local pass, two small all-gathers) with the stream's hint, retried once lower,
+    then the histogram passes. Hints are the same on every rank (derived from all-gathered keys)."""
 
     def __init__(self, names: Sequence[str], shapes: Mapping[str, torch.Size], device: torch.device) -> None:
         self.names, self.shapes = list(names), dict(shapes)
         self.comm = collective(device)
-        self.hints: dict[str, float] = {}  # unused (kept for the state's format)
+        self.hints: dict[str, float] = {}  # per request stream (saved with a training state)
 
     def select(self, grads: Mapping[str, torch.Tensor | None], count: int, pool: EligiblePool,
                stream: str) -> Allocation:
@@ -201,21 +217,10 @@ class ShardedAllocator:
         device = next(iter(masks.values())).device
         values = {n: local(g).detach().float() if (g := grads.get(n)) is not None
                   else torch.zeros(self.shapes[n], device=device) for n in self.names}
-        if device.type == "cpu":  # the selector's histograms live on the CPU: views, no copy
-            found = sharded_topk(values, self.names, count, self.comm, masks)
-            return Allocation(dict(found.index), found.count, found.threshold, False)
-        found = sharded_topk(_to_host(values), self.names, count, self.comm, _to_host(masks))
-        names = [n for n in self.names if n in found.index]  # one copy back, split on the device
-        flat = torch.cat([found.index[n] for n in names]).to(device) if names else None
-        parts = flat.split([found.index[n].numel() for n in names]) if flat is not None else ()
-        return Allocation(dict(zip(names, parts)), found.count, found.threshold, False)
-
-
-def _to_host(tensors: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    """Device tensors on the CPU in one copy (one sync), as views of it in their shapes."""
-    names = list(tensors)
-    flat = torch.cat([tensors[n].reshape(-1) for n in names]).cpu()
-    return {n: part.view(tensors[n].shape) for n, part in zip(names, flat.split([tensors[n].numel() for n in names]))}
+        hint = self.hints.get(stream, 0.0)
+        found = sharded_topk(values, self.names, count, self.comm, masks, hint=hint)  # on the shards' device
+        self.hints[stream] = found.next_hint
+        return Allocation(dict(found.index), found.count, found.threshold, found.gathered)
 
 
 @torch.no_grad()

@@ -177,13 +177,29 @@ class Checkpoint:
         file.read_into(key, flat)
         return flat.view(info.shape)
 
-    def read_range(self, key: str, start: int, stop: int) -> torch.Tensor:
-        """Elements ``[start, stop)`` of the flattened tensor ``key``, read without the rest (1-D)."""
+    def read_range(self, key: str, start: int, stop: int, out: torch.Tensor | None = None) -> torch.Tensor:
+        """Elements ``[start, stop)`` of the flattened tensor ``key``, read without the rest (1-D).
+
+        ``out``: a contiguous 1-D CPU buffer of the tensor's dtype with at least ``stop - start``
+        elements; the elements are read into its front (positional reads, no allocation) and that
+        view is returned.
+        """
         file = self._file(key)
         info = file.infos[key]
         if not 0 <= start <= stop <= info.numel:
             raise ParameterError(f"{self.path}: range [{start}, {stop}) is outside tensor {key!r} of {info.numel}")
         size = info.dtype.itemsize
+        if out is not None:
+            piece = TensorInfo(key, (stop - start,), info.dtype)
+            flat = _check_out(out, piece, self.path)[: stop - start]
+            reader = getattr(file, "read_range_into", None)
+            if reader is not None:
+                reader(key, start * size, flat)
+            elif stop > start:
+                flat.view(torch.uint8).copy_(torch.frombuffer(bytearray(file.read_bytes(key, start * size,
+                                                                                         stop * size)),
+                                                              dtype=torch.uint8))
+            return flat
         raw = bytearray(file.read_bytes(key, start * size, stop * size))
         if not raw:
             return torch.empty(0, dtype=info.dtype)

@@ -257,6 +257,12 @@ class SafetensorsFile:
         if entry.end > entry.begin:
             read_exact(self._fd, byte_view(flat), self._header.data_start + entry.begin, self.path)
 
+    def read_range_into(self, name: str, start: int, flat: torch.Tensor) -> None:
+        """Bytes ``[start, start + flat.nbytes)`` of tensor ``name`` into ``flat`` (contiguous, CPU)."""
+        entry = self._header.entries[name]
+        if flat.numel():
+            read_exact(self._fd, byte_view(flat), self._header.data_start + entry.begin + start, self.path)
+
     def read_bytes(self, name: str, start: int, stop: int) -> bytes:
         """Raw bytes ``[start, stop)`` of tensor ``name``."""
         entry = self._header.entries[name]

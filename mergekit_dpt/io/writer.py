@@ -26,6 +26,7 @@ from mergekit_dpt.io.rawio import byte_view, copy_range, require_little_endian, 
 from mergekit_dpt.io.safetensors_format import encode_header, pack_header
 from mergekit_dpt.io.sidefiles import check_copy_files, check_extra_files, copy_durable, write_durable
 from mergekit_dpt.io.sizes import format_size, parse_size
+from mergekit_dpt.io.writeback import Writeback
 
 _CREATE = os.O_RDWR | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0)
 
@@ -39,13 +40,17 @@ class _Shard:
         self.data_len = sum(info.nbytes for info in infos)
         self.reserved = reserve_size(len(encode_header(self.entries, metadata)))
         self.fd = _create(path, self.data_start + self.data_len)
+        self.writeback = Writeback()
 
     @property
     def data_start(self) -> int:
         return 8 + self.reserved
 
-    def write(self, name: str, data: memoryview) -> None:
-        write_all(self.fd, data, self.data_start + self.entries[name].begin)
+    def write(self, name: str, data: memoryview, offset: int = 0) -> None:
+        """``data`` at byte ``offset`` of tensor ``name``'s planned place."""
+        start = self.data_start + self.entries[name].begin + offset
+        write_all(self.fd, data, start)
+        self.writeback.wrote(self.fd, start, len(data))
 
     def finish(self, metadata: Mapping[str, str]) -> None:
         """Write the header (moving the data if it outgrew its room), fsync and close."""
@@ -53,7 +58,7 @@ class _Shard:
         if len(header) > self.reserved:
             self._relocate(len(header))
         write_all(self.fd, memoryview(pack_header(header, self.reserved)), 0)
-        os.fsync(self.fd)
+        os.fsync(self.fd)  # the durability point: every byte, whatever write-back started earlier
         self.close()
 
     def _relocate(self, json_length: int) -> None:
@@ -140,6 +145,7 @@ class CheckpointWriter:
         self._shards: list[_Shard] = []
         self._shard_of: dict[str, _Shard] = {}
         self._written: set[str] = set()
+        self._parts: dict[str, int] = {}  # elements written so far of tensors written in parts
         self._lock = -1
         self.files: list[Path] = []  # the final paths, filled in by a successful commit
         self.replaced: Path | None = None  # where a foreign old target was moved (overwrite only)
@@ -215,6 +221,49 @@ class CheckpointWriter:
         except OSError as exc:
             raise _write_error(self.path, exc, f" (tensor {name!r})") from exc
         self._written.add(name)
+
+    def write_part(self, name: str, flat: torch.Tensor, start: int) -> None:
+        """Write elements ``[start, start + flat.numel())`` of tensor ``name`` (flat, its dtype).
+
+        A tensor may arrive in disjoint parts, in any order; it counts as written once its parts
+        cover every element (:meth:`commit` refuses a tensor left incomplete).
+        """
+        self._require_open()
+        info = self._specs.get(name)
+        if info is None:
+            raise ParameterError(f"{self.path}: tensor {name!r} is not among the writer's specs")
+        done = self._parts.get(name, 0)
+        if name in self._written or flat.dim() != 1 or flat.dtype != info.dtype or not (
+                start >= 0 and start + flat.numel() <= info.numel and done + flat.numel() <= info.numel):
+            raise ParameterError(
+                f"{self.path}: part [{start}, {start + flat.numel()}) of tensor {name!r} ({flat.dtype}, "
+                f"{flat.dim()}-D) does not fit its spec ({info.dtype}, {info.numel} elements, {done} written)"
+            )
+        data = cpu_contiguous(flat, name)
+        try:
+            self._shard_of[name].write(name, byte_view(data), start * info.dtype.itemsize)
+        except OSError as exc:
+            raise _write_error(self.path, exc, f" (tensor {name!r})") from exc
+        self._parts[name] = done + flat.numel()
+        if self._parts[name] == info.numel:
+            self._written.add(name)
+
+    def patch(self, name: str, positions: torch.Tensor, values: torch.Tensor) -> None:
+        """Overwrite single elements of a written tensor: flat ``positions`` get ``values`` (its dtype)."""
+        self._require_open()
+        info = self._specs.get(name)
+        if info is None or name not in self._written:
+            raise ParameterError(f"{self.path}: tensor {name!r} must be written before it is patched")
+        if values.dtype != info.dtype or positions.numel() != values.numel() or (
+                positions.numel() and not 0 <= int(positions.min()) <= int(positions.max()) < info.numel):
+            raise ParameterError(f"{self.path}: a patch of tensor {name!r} does not fit its spec")
+        raw = byte_view(cpu_contiguous(values.reshape(-1), name))
+        size = info.dtype.itemsize
+        try:
+            for i, position in enumerate(positions.tolist()):
+                self._shard_of[name].write(name, raw[i * size:(i + 1) * size], position * size)
+        except OSError as exc:
+            raise _write_error(self.path, exc, f" (tensor {name!r})") from exc
 
     def update_metadata(self, metadata: Mapping[str, str]) -> None:
         """Add or replace metadata entries; allowed until commit."""

@@ -14,8 +14,8 @@ from __future__ import annotations
 
 from mergekit_dpt.merge.api import MergeResult, build_plan, merge, write_merge
 from mergekit_dpt.merge.context import TaskTensor, TensorStats
-from mergekit_dpt.merge.engine import MergePlan, ProgressEvent
 from mergekit_dpt.merge.params import PerTask, param
+from mergekit_dpt.merge.plan import MergePlan, ProgressEvent
 from mergekit_dpt.merge.registry import (
     ENTRY_POINT_GROUP,
     MethodSpec,

@@ -31,8 +31,9 @@ from mergekit_dpt.checks import check_choice, compile_filters
 from mergekit_dpt.devices import parse_device
 from mergekit_dpt.errors import ParameterError
 from mergekit_dpt.io import CheckpointWriter, side_files
-from mergekit_dpt.merge.engine import DTYPES, MergePlan, Progress, TensorMerger, TensorParams, compute_statistics
+from mergekit_dpt.merge.engine import Piece, TensorMerger, can_fold, compute_statistics
 from mergekit_dpt.merge.params import params_to_json, parse_params
+from mergekit_dpt.merge.plan import DTYPES, MergePlan, Progress, TensorParams
 from mergekit_dpt.merge.reading import BaseLike, InputLike, InputSet, open_inputs
 from mergekit_dpt.merge.registry import MethodSpec, get_method
 from mergekit_dpt.merge.stats import Statistics
@@ -225,19 +226,26 @@ class MergeResult(Mapping[str, torch.Tensor]):
         writer = CheckpointWriter(target, self.plan.output_specs(), provenance("merge", **record),
                                   max_shard_size=shard, protect=self.inputs.files(), copy_files=copy,
                                   overwrite=overwrite, extra_files=written)
-        stats = self.statistics(progress)
+        fold = self._stats is None and can_fold(self.plan)  # the majority sign collected while merging
+        stats = self._fold_statistics(progress) if fold else self.statistics(progress)
         merger = TensorMerger(self.plan, stats)
+        if fold:
+            merger.start_fold()
         with writer, ThreadPoolExecutor(1, thread_name_prefix="dptmerge-write") as pool:
             pending: Future[None] | None = None
-            for name, value, sync in merger.tensors(progress, overlap=True):
+            for piece in merger.pieces(progress, overlap=True, in_pieces=True):
                 if pending is not None:
                     pending.result()
-                pending = pool.submit(writer.write, name, value)  # pwrite overlaps the next tensor
-                if sync:
+                pending = pool.submit(_write, writer, piece)  # pwrite overlaps the next tensor
+                if piece.sync:
                     pending.result()
                     pending = None
             if pending is not None:
                 pending.result()
+            for name, positions, values in merger.finish_fold():  # entries that took the provisional sign
+                writer.patch(name, positions, values)
+            if fold:
+                self._stats = stats
             extra = {"statistics": stats.summary()} if stats.summary() else {}
             if merger.nonfinite:
                 extra["nonfinite"] = merger.nonfinite
@@ -246,6 +254,12 @@ class MergeResult(Mapping[str, torch.Tensor]):
                 meta = json.loads(provenance("merge", **record)[METADATA_KEY])
                 writer.update_metadata({METADATA_KEY: json.dumps({**meta, **extra}, sort_keys=True, default=str)})
         return self._summary(writer.files, timer() - start, stats, merger.nonfinite, record["parameters"])
+
+    def _fold_statistics(self, progress: Progress | None) -> Statistics:
+        """The statistics but the majority sign, which the merge pass collects (not cached until then)."""
+        stats = compute_statistics(self.plan, progress, fold=True)
+        _warn_empty_selections(stats, [t.name for t in self.inputs.tasks])
+        return stats
 
     def _side_files(self, folder: bool) -> tuple[list[Path], dict[str, bytes]]:
         """The files written beside the tensors of a folder output: paths to copy, and files from bytes."""
@@ -264,6 +278,14 @@ class MergeResult(Mapping[str, torch.Tensor]):
             statistics=stats.summary(), skipped=sorted(k for k, r in inputs.copied.items() if r == "missing"),
             left_out=inputs.left_out, nonfinite=nonfinite,
         )
+
+
+def _write(writer: CheckpointWriter, piece: Piece) -> None:
+    """One value of the merge pass: a whole tensor, or a flat part of one at its offset."""
+    if piece.start is None:
+        writer.write(piece.name, piece.value)
+    else:
+        writer.write_part(piece.name, piece.value, piece.start)
 
 
 def _warn_empty_selections(stats: Statistics, names: Sequence[str]) -> None:

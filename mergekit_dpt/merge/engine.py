@@ -5,7 +5,9 @@ passes over the inputs, tensor by tensor:
 
 1. a global top-K selection per task (if the method asks for one): one :func:`select_scoped`
    call, exact (a sampled pass and a gathering pass for float32, whatever the number of tasks);
-2. the TIES majority sign (if asked for): one pass;
+2. the TIES majority sign (if asked for): one pass, unless the merge is written and the method says
+   which entries depend on the sign (``MethodSpec.sign_dependent``): the merge pass then counts the
+   elected signs itself and the few dependent entries are patched at the end (:mod:`.majority`);
 3. the merge pass: for each tensor, read the base and every task's delta into reused buffers,
    restrict to DPT masks, run the method's ``prepare``, trim every delta to its top-K selection,
    ``combine`` (on flat slices of ``CHUNK`` entries for an ``elementwise`` method, else on the
@@ -13,31 +15,35 @@ passes over the inputs, tensor by tensor:
    pipeline it (:mod:`.pipeline`): the next tensor is read while this one is computed and the
    previous one written.
 
-Peak memory is about (tasks + 3) x the largest tensor (inputs read ahead, inputs being merged,
-results) plus chunk-sized temporaries for elementwise methods (a whole-tensor method's own
-temporaries come on top); nothing scales with the number of tensors. Non-floating tensors, tensors
+A written merge of an elementwise method without ``prepare`` and with a global (or no) selection
+reads, computes and writes every tensor larger than ``PIECE_NUMEL`` entries in flat pieces of that
+size (positional reads into reused buffers; the writer places each piece at its offset): peak
+memory is then about (tasks + 3) x 2 x the piece, flat in model size. Other methods read whole
+tensors: about (tasks + 3) x the largest tensor (inputs read ahead, inputs being merged, results)
+plus chunk-sized temporaries for elementwise methods (a whole-tensor method's own temporaries come
+on top). Nothing scales with the number of tensors. Non-floating tensors, tensors
 excluded by ``--include``/``--exclude`` or missing from an input (``--allow-missing``) are copied
 from the base; tied aliases are merged once and written again under each name.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, replace
 from typing import Any
 
 import torch
 
-from mergekit_dpt.devices import CPU, DeviceBuffers, is_cpu
+from mergekit_dpt.checks import all_finite
+from mergekit_dpt.devices import DeviceBuffers, is_cpu
 from mergekit_dpt.errors import ParameterError
-from mergekit_dpt.io import TensorInfo
-from mergekit_dpt.merge import steps
+from mergekit_dpt.merge import selection, steps
 from mergekit_dpt.merge.context import TaskTensor, TensorStats
 from mergekit_dpt.merge.finite import check_merged, shape_of
-from mergekit_dpt.merge.pipeline import Schedule, pipeline_enabled
-from mergekit_dpt.merge.reading import Fetched, InputSet
-from mergekit_dpt.merge.registry import MethodSpec
+from mergekit_dpt.merge.pipeline import PIECE, Schedule, Unit, pieces_enabled, pipeline_enabled, split
+from mergekit_dpt.merge.plan import MergePlan, Meter, Progress, pass_bytes
+from mergekit_dpt.merge.reading import Fetched
 from mergekit_dpt.merge.selection import chunk_slices, keeps_zeros, selection_mask, shrink_to_selection
 from mergekit_dpt.merge.stats import (
     MAJORITY,
@@ -48,92 +54,33 @@ from mergekit_dpt.merge.stats import (
 )
 from mergekit_dpt.select import Selection
 
+PIECE_NUMEL = PIECE  # entries per piece of a tensor merged in pieces (rounded down to a multiple of CHUNK)
 ASYNC_NUMEL: int | None = None  # largest double-buffered tensor (None: see pipeline.Schedule)
-DTYPES: dict[str, torch.dtype | None] = {
-    "same": None, "float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16,
-    "float64": torch.float64,
-}
 
 
-@dataclass(frozen=True)
-class ProgressEvent:
-    """Where a merge is: bytes and tensors done in the current stage."""
+def can_fold(plan: MergePlan) -> bool:
+    """Whether the merge pass itself can collect the TIES majority sign (see :mod:`.majority`)."""
+    from mergekit_dpt.merge.majority import fold_enabled
 
-    stage: str  # "statistics" | "sums" | "merging"
-    done: int
-    total: int
-    tensors: int
-    tensors_total: int
+    spec, request = plan.spec, plan.request()
+    return (request.majority_sign and spec.sign_dependent is not None and spec.elementwise and fold_enabled()
+            and plan.tensor_params is None and is_cpu(plan.device) and (request.top_k is None or request.trim))
 
 
-Progress = Callable[[ProgressEvent], None]
-TensorParams = Callable[[str], tuple[Any, tuple[float, ...]]]
-"""Per-tensor parameters: tensor name -> (parsed params, weights), for configs whose values vary by tensor."""
+def compute_statistics(plan: MergePlan, progress: Progress | None = None, fold: bool = False) -> Statistics:
+    """The whole-model statistics the method asks for (streaming passes; none for most methods).
 
-
-@dataclass(frozen=True)
-class MergePlan:
-    """Everything a merge needs, validated; files are open."""
-
-    spec: MethodSpec
-    params: Any
-    weights: tuple[float, ...]
-    seed: int
-    inputs: InputSet
-    dtype: str = "same"
-    tensor_params: TensorParams | None = None  # None: ``params`` and ``weights`` hold for every tensor
-    device: torch.device = CPU  # where tensors are computed (parsed by devices.parse_device)
-
-    def for_tensor(self, key: str) -> tuple[Any, tuple[float, ...]]:
-        """The parameters and weights of tensor ``key``."""
-        if self.tensor_params is None:
-            return self.params, self.weights
-        return self.tensor_params(key)
-
-    def output_dtype(self, key: str) -> torch.dtype:
-        stored = self.inputs.base.dtype(key)
-        forced = DTYPES[self.dtype]
-        return forced if forced is not None and stored.is_floating_point else stored
-
-    def request(self) -> Request:
-        return self.spec.request(self.params, self.inputs.num_tasks)
-
-    def output_specs(self) -> list[TensorInfo]:
-        return [TensorInfo(k, self.inputs.shape(k), self.output_dtype(k)) for k in self.inputs.output_keys()]
-
-
-class _Meter:
-    """Turns byte counts into ProgressEvents for one stage."""
-
-    def __init__(self, progress: Progress | None, stage: str, total: int, tensors_total: int) -> None:
-        self.progress, self.stage, self.total, self.tensors_total = progress, stage, total, tensors_total
-        self.done = self.tensors = 0
-
-    def __call__(self, nbytes: int, tensors: int = 1) -> None:
-        self.done += nbytes
-        self.tensors += tensors
-        if self.progress is not None:
-            self.progress(ProgressEvent(self.stage, self.done, max(self.total, self.done), self.tensors,
-                                        max(self.tensors_total, self.tensors)))
-
-
-def _pass_bytes(inputs: InputSet) -> int:
-    return sum(inputs.base_nbytes(k) + sum(inputs.task_nbytes(t, k) for t in range(inputs.num_tasks))
-               for k in inputs.keys)
-
-
-def compute_statistics(plan: MergePlan, progress: Progress | None = None) -> Statistics:
-    """The whole-model statistics the method asks for (streaming passes; none for most methods)."""
+    ``fold``: leave the majority sign to the merge pass (:meth:`TensorMerger.start_fold`)."""
     request = plan.request()
     stats = Statistics({}, {}, {})
     inputs = plan.inputs
     top_k = request.top_k
     if top_k is not None and top_k.scope == "global":
-        meter = _Meter(progress, "statistics", 2 * _pass_bytes(inputs), 2 * len(inputs.keys) * inputs.num_tasks)
+        meter = Meter(progress, "statistics", 2 * pass_bytes(inputs), 2 * len(inputs.keys) * inputs.num_tasks)
         stats.selections = {top_k.label: global_selections(top_k, inputs, plan.spec.prepare, plan.params,
                                                            plan.seed, meter, plan.device)}
-    if request.majority_sign:
-        meter = _Meter(progress, "sums", _pass_bytes(inputs), len(inputs.keys))
+    if request.majority_sign and not fold:
+        meter = Meter(progress, "sums", pass_bytes(inputs), len(inputs.keys))
         merger = TensorMerger(plan, stats)
         total = 0.0
         for key in inputs.keys:
@@ -151,6 +98,18 @@ class _Read:
     deltas: list[torch.Tensor]  # masked, prepared, trimmed (when asked)
     eligible: list[torch.Tensor | None]  # the DPT masks
     selections: list[Selection] | None  # the top-K selection of each task, if asked for
+    chunk0: int = 0  # the index of the first chunk (a piece of a tensor starts at chunk0 * CHUNK)
+
+
+@dataclass(frozen=True)
+class Piece:
+    """One value the merge pass hands to a writer: a whole tensor (``start`` None) or flat entries
+    ``[start, start + value.numel())`` of it. ``sync``: the value is overwritten by the next one."""
+
+    name: str
+    value: torch.Tensor
+    start: int | None
+    sync: bool
 
 
 class TensorMerger:
@@ -167,13 +126,17 @@ class TensorMerger:
         self.nonfinite: dict[str, dict[str, Any]] = {}  # --allow-nonfinite: tensor -> counts and cause
         self.host_combined: set[str] = set()  # cpu_only methods whose combine ran on the CPU (--device cuda)
         self._merged = set(plan.inputs.keys)
+        self.fold: Any = None  # a majority.MajorityFold collecting the TIES majority sign while merging
+        self._parts: dict[tuple[str, bool], int] = {}  # non-finite counts of tensors merged in pieces
 
     def bytes_of(self, key: str) -> int:
         inputs = self.plan.inputs
         return inputs.base_nbytes(key) + sum(inputs.task_nbytes(t, key) for t in range(inputs.num_tasks))
 
-    def read(self, key: str, fetched: Fetched | None = None) -> _Read:
+    def read(self, key: str, fetched: Fetched | None = None, span: tuple[int, int] | None = None) -> _Read:
         """theta_0 and every task's delta of ``key``: masked, prepared, and trimmed if the method asks."""
+        if span is not None:
+            return self._read_span(key, span, fetched)
         plan, inputs = self.plan, self.plan.inputs
         params = plan.for_tensor(key)[0]
         base = inputs.read_base(key, fetched)
@@ -198,6 +161,37 @@ class TensorMerger:
                     shrink_to_selection(selections[t], t, key, c, delta[sl])
         return _Read(base, deltas, masks, selections)
 
+    def _read_span(self, key: str, span: tuple[int, int], fetched: Fetched | None) -> _Read:
+        """Entries ``span`` of what :meth:`read` gives (an elementwise method without ``prepare`` and
+        with a global or no selection: see :meth:`splittable`)."""
+        inputs, (start, stop) = self.plan.inputs, span
+        raw = fetched if fetched is not None else inputs.fetch_range(key, "big", start, stop)
+        base = inputs.read_base(key, raw)
+        cdtype = inputs.compute_dtype(key)
+        masks = [inputs.read_mask(t, key, span) for t in range(inputs.num_tasks)]
+        deltas = []
+        for t in range(inputs.num_tasks):
+            delta = inputs.read_delta(t, key, base, inputs.buffers.get(f"delta{t}", stop - start, cdtype), raw)
+            mask = masks[t]
+            if mask is not None:
+                delta.mul_(mask)
+            deltas.append(delta)
+        selections = self._selections(key, deltas, masks)
+        chunk0 = start // selection.CHUNK
+        if selections is not None and self._request(key).trim:
+            for t, delta in enumerate(deltas):
+                for c, sl in enumerate(chunk_slices(delta.numel())):
+                    shrink_to_selection(selections[t], t, key, chunk0 + c, delta[sl])
+        return _Read(base, deltas, masks, selections, chunk0)
+
+    def splittable(self, key: str) -> bool:
+        """Whether ``key`` may be merged in pieces (exactly the same result: see the module docstring)."""
+        spec = self.plan.spec
+        if not (spec.elementwise and spec.prepare is None and is_cpu(self.device) and pieces_enabled()):
+            return False
+        top_k = self._request(key).top_k
+        return (top_k is None or top_k.scope == "global") and self.plan.inputs.can_split()
+
     def majority_contribution(self, key: str) -> float:
         """This tensor's share of the TIES majority: sum over coordinates of sign(sum_t w_t trimmed_t)."""
         read = self.read(key)
@@ -218,6 +212,34 @@ class TensorMerger:
             else:
                 total += float(signs)
         return float(on_device) if on_device is not None else total
+
+    def start_fold(self) -> None:
+        """Collect the majority sign during the merge pass (the statistics were computed with ``fold``);
+        tensors are merged with a provisional sign until :meth:`finish_fold`."""
+        from mergekit_dpt.merge.majority import MajorityFold
+
+        params, weights = self.plan.params, self.plan.weights
+        dependent = self.plan.spec.sign_dependent
+        if dependent is None:  # pragma: no cover - can_fold checks it
+            raise ParameterError(f"method {self.plan.spec.name!r} cannot fold its majority sign")
+        self.fold = MajorityFold(weights, lambda deltas: dependent(deltas, weights, params))
+
+    def finish_fold(self) -> Iterator[tuple[str, torch.Tensor, torch.Tensor]]:
+        """Set the majority sign; (name, flat positions, values in the output dtype) of every entry
+        whose merged value depends on it, aliases included (to be patched into the output)."""
+        fold, self.fold = self.fold, None
+        if fold is None:
+            return
+        self.stats.sums[MAJORITY] = fold.total
+        inputs = self.plan.inputs
+        for key, positions, base, deltas in fold.entries():
+            stats = TensorStats(key, inputs.shape(key), (), self._majority())
+            merged = torch.add(self._combine(key, base, deltas, stats), base)
+            if not all_finite(merged):
+                self._check_finite(key, merged, [base, *deltas], None)
+            values = merged.to(self.plan.output_dtype(key))
+            for name in (key, *sorted(a for a, c in inputs.aliases.items() if c == key)):
+                yield name, positions, values
 
     def _request(self, key: str) -> Request:
         """What the method asks for tensor ``key`` (the plan's request unless parameters vary by tensor)."""
@@ -253,7 +275,8 @@ class TensorMerger:
             elif trim and not keeps_zeros(read.selections[t]):
                 out.append(delta[sl] != 0)  # a trimmed delta is non-zero exactly where it is kept
             else:
-                out.append(selection_mask(read.selections[t], t, key, c, delta[sl], part, self._scratch))
+                out.append(selection_mask(read.selections[t], t, key, read.chunk0 + c, delta[sl], part,
+                                          self._scratch))
         return out
 
     def _majority(self) -> float:
@@ -273,18 +296,22 @@ class TensorMerger:
                     whole[sl] = part
         return TensorStats(key, shape, [m.view(shape) for m in masks], self._majority())
 
-    def merge(self, key: str, slot: str = "0", fetched: Fetched | None = None) -> torch.Tensor:
-        """theta_0 + combine(...) for one merged tensor, flat, in the output dtype.
+    def merge(self, key: str, slot: str = "0", fetched: Fetched | None = None,
+              span: tuple[int, int] | None = None) -> torch.Tensor:
+        """theta_0 + combine(...) for one merged tensor (or its entries ``span``), flat, in the output dtype.
 
         The result lives in the output buffers of ``slot`` (borrowed until that slot is used again).
         """
         inputs, spec = self.plan.inputs, self.plan.spec
-        read = self.read(key, fetched)
-        host = inputs.buffer(f"out{slot}", key)
+        read = self.read(key, fetched, span)
+        host = inputs.buffers.get(f"out{slot}", read.base.numel(), inputs.compute_dtype(key))
         out = host if is_cpu(self.device) else self._dev.get("out", host.numel(), host.dtype)
         if spec.elementwise:  # bounded temporaries: the method sees slices, the result is the same
             for c, sl in enumerate(chunk_slices(out.numel())):
-                part = self._combine(key, read.base[sl], [d[sl] for d in read.deltas], self._stats(key, read, c, sl))
+                deltas = [d[sl] for d in read.deltas]
+                if self.fold is not None:
+                    self.fold.observe(key, read.chunk0 * selection.CHUNK + sl.start, read.base[sl], deltas)
+                part = self._combine(key, read.base[sl], deltas, self._stats(key, read, c, sl))
                 torch.add(part, read.base[sl], out=out[sl])
         else:
             shape = inputs.shape(key)
@@ -320,7 +347,7 @@ class TensorMerger:
         dtype = self.plan.output_dtype(key)
         if flat.dtype == dtype:
             return flat
-        cast = self.plan.inputs.buffer(f"cast{slot}", key, dtype)
+        cast = self.plan.inputs.buffers.get(f"cast{slot}", flat.numel(), dtype)
         cast.copy_(flat)
         if dtype.is_floating_point:
             self._check_finite(key, cast, [flat], flat.dtype)
@@ -328,54 +355,88 @@ class TensorMerger:
 
     def _check_finite(self, key: str, values: torch.Tensor, sources: list[torch.Tensor],
                       cast_from: torch.dtype | None) -> None:
+        numel = self.plan.inputs.numel(key)
         check_merged(self.plan.spec.name, self.plan.inputs.allow_nonfinite, self.nonfinite, key, values, sources,
-                     cast_from)
+                     cast_from, self._parts if values.numel() != numel else None, numel)
 
     def tensors(self, progress: Progress | None = None,
                 overlap: bool = False) -> Iterator[tuple[str, torch.Tensor, bool]]:
-        """(name, value, sync) for every output tensor, aliases right after their tensor.
+        """(name, value, sync) for every output tensor, whole (see :meth:`pieces`)."""
+        for piece in self.pieces(progress, overlap):
+            yield piece.name, piece.value, piece.sync
+
+    def pieces(self, progress: Progress | None = None, overlap: bool = False,
+               in_pieces: bool = False) -> Iterator[Piece]:
+        """Every output tensor as one or more :class:`Piece`, aliases right after their tensor.
 
         A value is borrowed until the next one is produced. With ``overlap`` (and the pipeline not
         switched off, see :func:`pipeline_enabled`) the merge is pipelined: a reader thread reads the
-        next tensor's inputs into its own buffers while this one is computed, and a value stays valid
+        next unit's inputs into its own buffers while this one is computed, and a value stays valid
         while the next one is computed (``sync`` False), so the caller may write it in the background.
-        Tensors then come in an order of their own (two of the largest are not computed back to back);
-        writers place tensors by name, so the bytes written are the same.
+        Units then come in an order of their own (two of the largest are not computed back to back);
+        writers place them by name and offset, so the bytes written are the same. With ``in_pieces``
+        a tensor larger than ``PIECE_NUMEL`` entries that :meth:`splittable` allows comes as flat
+        pieces of that many entries (memory bounded by the piece, not the tensor; the same values).
         """
         inputs = self.plan.inputs
         overlap = overlap and pipeline_enabled()
-        schedule = Schedule(self._canonical(), [inputs.numel(k) for k in self._canonical()], inputs.num_tasks + 1,
-                            overlap, ASYNC_NUMEL)
-        meter = _Meter(progress, "merging", _pass_bytes(inputs), len(inputs.output_keys()))
+        units = self._units(in_pieces)
+        by_label = {u.label: u for u in units}
+        schedule = Schedule(list(by_label), [self._numel(u) for u in units], inputs.num_tasks + 1, overlap,
+                            ASYNC_NUMEL)
+        meter = Meter(progress, "merging", pass_bytes(inputs), len(inputs.output_keys()))
         prefetch = overlap and inputs.can_prefetch()
         reader = ThreadPoolExecutor(1, thread_name_prefix="dptmerge-read") if prefetch else None
         ahead: Future[Fetched] | None = None
+        left = {k: inputs.numel(k) for k in self._canonical()}
         try:
-            for index, key in enumerate(schedule.keys):
-                slot, nxt = schedule.slot(index), schedule.next_key(index)
+            for index, label in enumerate(schedule.keys):
+                unit, slot, nxt = by_label[label], schedule.slot(index), schedule.next_key(index)
                 fetched = ahead.result() if ahead is not None else None
-                if fetched is None and prefetch and key in self._merged:
-                    fetched = inputs.fetch(key, slot)  # no read-ahead possible: read into the slot now
+                if fetched is None and prefetch and unit.key in self._merged:
+                    fetched = self._fetch(unit, slot)  # no read-ahead possible: read into the slot now
                 ahead = None
-                if reader is not None and nxt in self._merged and schedule.can_read_ahead(index):
-                    ahead = reader.submit(inputs.fetch, nxt, schedule.slot(index + 1))  # read while computing
-                value = self.merge(key, slot, fetched) if key in self._merged else self.copy(key, slot)
-                yield from self._emit(key, value, not schedule.can_read_ahead(index), meter)
+                if reader is not None and nxt is not None and by_label[nxt].key in self._merged \
+                        and schedule.can_read_ahead(index):
+                    ahead = reader.submit(self._fetch, by_label[nxt], schedule.slot(index + 1))  # read while computing
+                value = (self.merge(unit.key, slot, fetched, unit.span) if unit.key in self._merged
+                         else self.copy(unit.key, slot))
+                left[unit.key] -= value.numel()
+                yield from self._emit(unit, value, not schedule.can_read_ahead(index), meter, left[unit.key] == 0)
         finally:
             if ahead is not None:
                 ahead.cancel()
             if reader is not None:
                 reader.shutdown(wait=True)
 
+    def _units(self, in_pieces: bool) -> list[Unit]:
+        inputs = self.plan.inputs
+        chunk = selection.CHUNK
+        piece = max(chunk, PIECE_NUMEL // chunk * chunk)  # chunk boundaries of pieces = those of the tensor
+        units: list[Unit] = []
+        for key in self._canonical():
+            whole = not in_pieces or key not in self._merged or not self.splittable(key)
+            units += [Unit(key)] if whole else split(key, inputs.numel(key), piece)
+        return units
+
+    def _numel(self, unit: Unit) -> int:
+        return self.plan.inputs.numel(unit.key) if unit.stop is None else unit.stop - unit.start
+
+    def _fetch(self, unit: Unit, slot: str) -> Fetched:
+        inputs = self.plan.inputs
+        return inputs.fetch(unit.key, slot) if unit.stop is None else \
+            inputs.fetch_range(unit.key, slot, unit.start, unit.stop)
+
     def _canonical(self) -> list[str]:
         inputs = self.plan.inputs
         return [k for k in inputs.output_keys() if k not in inputs.aliases]
 
-    def _emit(self, key: str, value: torch.Tensor, sync: bool,
-              meter: _Meter) -> Iterator[tuple[str, torch.Tensor, bool]]:
-        inputs = self.plan.inputs
-        value = value.view(inputs.shape(key))
+    def _emit(self, unit: Unit, value: torch.Tensor, sync: bool, meter: Meter, last: bool) -> Iterator[Piece]:
+        inputs, key = self.plan.inputs, unit.key
+        if unit.stop is None:
+            value = value.view(inputs.shape(key))
         aliases = sorted(a for a, c in inputs.aliases.items() if c == key)
         for name in (key, *aliases):
-            yield name, value, sync
-        meter(self.bytes_of(key) if key in self._merged else 0, 1 + len(aliases))
+            yield Piece(name, value, None if unit.stop is None else unit.start, sync)
+        nbytes = self.bytes_of(key) * value.numel() // max(1, inputs.numel(key)) if key in self._merged else 0
+        meter(nbytes, 1 + len(aliases) if last else 0)

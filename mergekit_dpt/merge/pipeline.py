@@ -10,14 +10,47 @@ the buffer slot of every tensor so that no stage overwrites what another one sti
 from __future__ import annotations
 
 import os
+from dataclasses import dataclass
 
 MIN_CAP = 1 << 22  # tensors of up to this many entries are always double-buffered
+PIECE = MIN_CAP  # entries of one piece of a tensor merged in pieces (a multiple of selection.CHUNK)
 
 
 def pipeline_enabled() -> bool:
     """Whether writes may overlap reads and compute (``MERGEKIT_DPT_PIPELINE=0`` switches it off,
     for profiling the stages one after the other; the bytes written are the same either way)."""
     return os.environ.get("MERGEKIT_DPT_PIPELINE", "1") != "0"
+
+
+def pieces_enabled() -> bool:
+    """Whether large tensors of elementwise merges are merged in pieces (``MERGEKIT_DPT_PIECES=0``
+    merges every tensor whole; the bytes written are the same either way)."""
+    return os.environ.get("MERGEKIT_DPT_PIECES", "1") != "0"
+
+
+@dataclass(frozen=True)
+class Unit:
+    """What one step of the merge pass reads, computes and writes: a tensor, or entries
+    ``[start, stop)`` of its flat values (``stop`` None: the whole tensor)."""
+
+    key: str
+    start: int = 0
+    stop: int | None = None
+
+    @property
+    def label(self) -> str:
+        return self.key if self.stop is None else f"{self.key}\x00{self.start}"
+
+    @property
+    def span(self) -> tuple[int, int] | None:
+        return None if self.stop is None else (self.start, self.stop)
+
+
+def split(key: str, numel: int, piece: int) -> list[Unit]:
+    """``key`` as pieces of ``piece`` entries (one whole unit when it is not larger)."""
+    if numel <= piece:
+        return [Unit(key)]
+    return [Unit(key, start, min(start + piece, numel)) for start in range(0, numel, piece)]
 
 
 class Schedule:

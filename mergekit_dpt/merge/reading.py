@@ -118,8 +118,10 @@ class InputSet:
     def read_base(self, key: str, raw: Fetched | None = None) -> torch.Tensor:
         """The base values of ``key``, flat, in the compute dtype (a reused buffer)."""
         cdtype = self.compute_dtype(key)
-        if raw is not None:
-            return raw.base if raw.base.dtype == cdtype else self.buffer("base", key).copy_(raw.base)
+        if raw is not None:  # whole, or a piece (sized by what was fetched)
+            if raw.base.dtype == cdtype:
+                return raw.base
+            return self.buffers.get("base", raw.base.numel(), cdtype).copy_(raw.base)
         return _read_as(self.base, key, self.buffer("base", key), self.buffers, cdtype)
 
     def read_delta(self, task: int, key: str, base: torch.Tensor, out: torch.Tensor,
@@ -149,6 +151,37 @@ class InputSet:
         stores = [self.base, *(t.store for t in self.tasks if t.store is not None)]
         return all(s.files for s in stores) and all(t.kind != "vector" for t in self.tasks)
 
+    def can_split(self) -> bool:
+        """Whether every input of a tensor can be read in pieces into reused buffers (files opened
+        with :func:`mergekit_dpt.io.open_checkpoint`; masks from files or memory)."""
+        from mergekit_dpt.io.reader import Checkpoint
+
+        if not isinstance(self.base, Checkpoint):
+            return False
+        for t in self.tasks:
+            if t.kind == "reference" and t.store is None:
+                continue
+            if t.kind not in ("finetuned", "stored") or not isinstance(t.store, Checkpoint):
+                return False
+            if t.mask is not None and not hasattr(t.mask.store, "read_range"):
+                return False
+        return True
+
+    def fetch_range(self, key: str, slot: str, start: int, stop: int) -> Fetched:
+        """Entries ``[start, stop)`` of ``key``'s stored base and task tensors into the buffers of
+        ``slot`` (positional reads; needs :meth:`can_split`)."""
+        n = stop - start
+        names = [f"pre{slot}.base"] + [f"pre{slot}.{i}" for i in range(self.num_tasks)]
+        base = self.base.read_range(key, start, stop, out=self.buffers.get(names[0], n, self.base.dtype(key)))
+        tasks: list[torch.Tensor | None] = []
+        for i, t in enumerate(self.tasks):
+            if t.store is not None:
+                buf = self.buffers.get(names[i + 1], n, t.store.dtype(key))
+                tasks.append(t.store.read_range(key, start, stop, out=buf))
+            else:
+                tasks.append(None)
+        return Fetched(key, base, tasks)
+
     def fetch(self, key: str, slot: str) -> Fetched:
         """Read ``key``'s stored base and task tensors into the buffers of ``slot`` (I/O only).
 
@@ -171,9 +204,17 @@ class InputSet:
                 tasks.append(None)
         return Fetched(key, base.reshape(-1), tasks)
 
-    def read_mask(self, task: int, key: str) -> torch.Tensor | None:
+    def read_mask(self, task: int, key: str, span: tuple[int, int] | None = None) -> torch.Tensor | None:
+        """Task ``task``'s DPT mask of ``key``, flat bool (entries ``span`` only, if given)."""
         mask = self.tasks[task].mask
-        return None if mask is None else mask.get(key, self.numel(key))
+        if mask is None:
+            return None
+        if span is None:
+            return mask.get(key, self.numel(key))
+        if key not in mask.store.keys():  # as MaskFile.get: absent from a complete file = empty
+            return torch.zeros(span[1] - span[0], dtype=torch.bool)
+        values = mask.store.read_range(key, *span).reshape(-1)
+        return values if values.dtype == torch.bool else values != 0
 
     def read_copy(self, key: str, buffer: str = "copy") -> torch.Tensor:
         """A copied tensor's base value (the reused buffer ``buffer`` of its own dtype)."""

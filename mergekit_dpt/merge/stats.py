@@ -175,7 +175,10 @@ class TaskChunkSource:
     """A TensorSource over every task's prepared, masked delta, tensor by tensor, in chunks.
 
     Names are ``chunk_name(task, key, chunk)`` in the order key, task, chunk, so the base of a tensor
-    is read once per pass and one task's delta is held at a time.
+    is read once per pass and one task's delta is held at a time. A tensor larger than the window (the
+    merge pass's piece, when the inputs can be read in pieces) is read in windows: its names go window
+    by window (key, window, task, chunk), so the base of a window is read once per pass too; every
+    scope (task) still sees its chunks in position order, which is all a selection depends on.
     """
 
     def __init__(self, inputs: InputSet, prepare: Any, params: Any, seed: int, progress: Progress | None,
@@ -188,12 +191,20 @@ class TaskChunkSource:
         self._progress = progress
         self._index: dict[str, tuple[int, str, slice]] = {}
         self._names: list[str] = []
-        for key in inputs.keys:
-            for t in range(inputs.num_tasks):
-                for c, sl in enumerate(chunk_slices(inputs.numel(key))):
-                    name = chunk_name(t, key, c)
-                    self._index[name] = (t, key, sl)
-                    self._names.append(name)
+        self._window = _window(inputs, prepare, device)
+        for key in inputs.keys:  # windows of a large tensor in order, every task's chunks within each
+            slices = list(enumerate(chunk_slices(inputs.numel(key))))
+            step = self._window if self._window and inputs.numel(key) > self._window else inputs.numel(key)
+            for w0 in range(0, inputs.numel(key), max(1, step)):
+                for t in range(inputs.num_tasks):
+                    for c, sl in slices:
+                        if w0 <= sl.start < w0 + step:
+                            name = chunk_name(t, key, c)
+                            self._index[name] = (t, key, sl)
+                            self._names.append(name)
+        self._window_at: tuple[int, str, int] | None = None  # (task, tensor, start) of the loaded window
+        self._window_base_at: tuple[str, int] | None = None
+        self._window_base = self._window_delta = torch.empty(0)
         self._loaded: tuple[int, str] | None = None
         self._base_key: str | None = None
         self._base: torch.Tensor | None = None
@@ -214,6 +225,12 @@ class TaskChunkSource:
 
     def values(self, name: str) -> torch.Tensor:
         t, key, sl = self._index[name]
+        window = self._window
+        if window and self._inputs.numel(key) > window:  # read in windows: every task's, once
+            w0 = sl.start // window * window
+            if self._window_at != (t, key, w0):
+                self._load_window(t, key, w0, min(w0 + window, self._inputs.numel(key)))
+            return self._window_delta[sl.start - w0:sl.stop - w0]
         if self._loaded != (t, key):
             self._load(t, key)
         assert self._delta is not None  # set by _load
@@ -260,6 +277,33 @@ class TaskChunkSource:
             self._device_mask = self._device.upload("mask", mask)
         return self._device_mask
 
+    def _load_window(self, t: int, key: str, start: int, stop: int) -> None:
+        """Task ``t``'s masked delta at entries ``[start, stop)`` of ``key`` (positional reads; the base
+        window is kept while the tasks of one window are read, as the base of a whole tensor is)."""
+        from mergekit_dpt.merge.reading import Fetched
+
+        inputs, n = self._inputs, stop - start
+        if self._window_base_at != (key, start):
+            out = inputs.buffers.get("pres0.base", n, inputs.base.dtype(key))  # the merge pass reuses it
+            raw = inputs.base.read_range(key, start, stop, out=out)
+            self._window_base = inputs.read_base(key, Fetched(key, raw, []))
+            self._window_base_at = (key, start)
+            if self._progress:
+                self._progress(inputs.base_nbytes(key) * n // inputs.numel(key), 0)
+        store = inputs.tasks[t].store
+        stored = None if store is None else store.read_range(
+            key, start, stop, out=inputs.buffers.get(f"pres0.{t}", n, store.dtype(key)))
+        tasks: list[torch.Tensor | None] = [stored if i == t else None for i in range(inputs.num_tasks)]
+        cdtype = inputs.compute_dtype(key)
+        delta = inputs.read_delta(t, key, self._window_base, self._buffers.get("window", n, cdtype),
+                                  Fetched(key, self._window_base, tasks))
+        mask = inputs.read_mask(t, key, (start, stop))
+        if mask is not None:
+            delta.mul_(mask)
+        self._window_delta, self._window_at = delta, (t, key, start)
+        if self._progress:
+            self._progress(inputs.task_nbytes(t, key) * n // inputs.numel(key), int(stop == inputs.numel(key)))
+
     def _load(self, t: int, key: str) -> None:
         inputs = self._inputs
         if self._base_key != key:
@@ -279,6 +323,18 @@ class TaskChunkSource:
         self._delta, self._loaded = self._device.upload("delta", delta), (t, key)
         if self._progress:
             self._progress(inputs.task_nbytes(t, key), 1)
+
+
+def _window(inputs: InputSet, prepare: Any, device: torch.device) -> int | None:
+    """Entries per window when large tensors are read in windows (every task's delta of one window
+    at a time: memory bounded by the window, each byte read once), or None (whole tensors)."""
+    from mergekit_dpt.merge import engine, selection
+    from mergekit_dpt.merge.pipeline import pieces_enabled
+
+    if prepare is not None or not is_cpu(device) or not pieces_enabled() or not inputs.can_split():
+        return None
+    chunk = selection.CHUNK
+    return max(chunk, engine.PIECE_NUMEL // chunk * chunk)
 
 
 def global_selections(

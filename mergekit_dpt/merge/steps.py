@@ -10,6 +10,7 @@ then ``masked_sum``; task arithmetic and its relatives are ``task_sum``.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
 import torch
 
@@ -33,12 +34,78 @@ def task_sum(deltas: Sequence[torch.Tensor], weights: Sequence[float], lam: floa
 
 def trim(delta: torch.Tensor, keep: torch.Tensor) -> torch.Tensor:
     """``delta`` where ``keep`` is True, 0 elsewhere (the TIES trim, any top-K restriction)."""
+    if keep.dtype == torch.bool and keep.shape == delta.shape and _bits(delta) is not None:
+        return keep_only_(delta.clone(), keep)
     return torch.where(keep, delta, torch.zeros((), dtype=delta.dtype))
+
+
+_BIT_VIEWS = {torch.float32: torch.int32, torch.float64: torch.int64, torch.float16: torch.int16,
+              torch.bfloat16: torch.int16}
+
+
+def _bits(values: torch.Tensor) -> torch.Tensor | None:
+    dtype = _BIT_VIEWS.get(values.dtype)
+    return None if dtype is None else values.view(dtype)
+
+
+def keep_only_(values: torch.Tensor, keep: torch.Tensor) -> torch.Tensor:
+    """``values`` where ``keep`` is True, +0.0 elsewhere, in place: ``torch.where(keep, values, 0)``.
+
+    An AND of the bits with 0 or all ones (bit-identical to ``where``, NaN included, and many times
+    faster on CPU); ``keep`` has ``values``' shape.
+    """
+    bits = _bits(values)
+    if bits is None or keep.dtype != torch.bool or keep.shape != values.shape:
+        return values.copy_(torch.where(keep, values, torch.zeros((), dtype=values.dtype, device=values.device)))
+    bits.bitwise_and_(keep.to(bits.dtype).neg_())
+    return values
+
+
+DRAW_CHUNK = 1 << 16  # draws taken at a time by :func:`random_drop_`
+
+
+class UniformDraws:
+    """The numbers ``torch.rand(numel, generator=generator, dtype=dtype)`` draws, taken in pieces.
+
+    Torch's CPU generator fills a tensor one draw per element in order, so consecutive pieces drawn
+    from one generator are the numbers of one call: the same draws without a temporary of the
+    whole tensor's size.
+    """
+
+    def __init__(self, generator: torch.Generator, dtype: torch.dtype = torch.float32) -> None:
+        self._generator, self._dtype = generator, dtype
+
+    def take(self, numel: int, out: torch.Tensor | None = None) -> torch.Tensor:
+        """The next ``numel`` draws (flat; into ``out``, a 1-D buffer of at least ``numel``, if given)."""
+        if out is None:
+            return torch.rand(numel, generator=self._generator, dtype=self._dtype)
+        return out[:numel].uniform_(generator=self._generator)
+
+
+def random_drop_(delta: torch.Tensor, drop_rate: float, generator: torch.Generator) -> torch.Tensor:
+    """``delta`` (contiguous) where ``torch.rand(numel, generator=generator) >= drop_rate``, +0.0
+    elsewhere, in place and in pieces (no temporaries of the tensor's size)."""
+    flat = delta.view(-1)
+    draws = UniformDraws(generator)
+    buffer = torch.empty(min(flat.numel(), DRAW_CHUNK), dtype=torch.float32)
+    for start in range(0, flat.numel(), DRAW_CHUNK):
+        part = flat[start : start + DRAW_CHUNK]
+        keep_only_(part, draws.take(part.numel(), buffer) >= drop_rate)
+    return delta
 
 
 def random_keep(numel: int, drop_rate: float, generator: torch.Generator) -> torch.Tensor:
     """An i.i.d. keep-mask: each entry kept with probability 1 - drop_rate (DARE)."""
     return torch.rand(numel, generator=generator) >= drop_rate
+
+
+def abs_sum64(values: torch.Tensor, wide: torch.Tensor | None = None) -> float:
+    """``float(values.abs().sum(dtype=torch.float64))``: the same float64 sum, with fewer temporaries.
+
+    ``wide``: a float64 buffer of ``values``' shape to reuse (the sum reads the whole tensor at once).
+    """
+    wide = torch.empty(values.shape, dtype=torch.float64, device=values.device) if wide is None else wide
+    return float(wide.copy_(values).abs_().sum())
 
 
 def drop_and_rescale(delta: torch.Tensor, keep: torch.Tensor, drop_rate: float, rescale: bool = True,
@@ -47,7 +114,12 @@ def drop_and_rescale(delta: torch.Tensor, keep: torch.Tensor, drop_rate: float, 
 
     ``out`` may be ``delta`` itself (the drop in place).
     """
-    kept = torch.where(keep, delta, torch.zeros((), dtype=delta.dtype), out=out)
+    if out is delta:
+        kept = keep_only_(delta, keep)
+    elif out is None:
+        kept = trim(delta, keep)
+    else:
+        kept = torch.where(keep, delta, torch.zeros((), dtype=delta.dtype), out=out)
     if rescale and drop_rate < 1:
         kept.div_(1.0 - drop_rate)
     return kept
@@ -175,9 +247,55 @@ def rank_window(values: torch.Tensor, drop_top: int, keep: int) -> torch.Tensor:
     magnitude plus the first (by position) of those equal to it, as many as m allows.
     """
     magnitude = values.abs()
-    if not bool(torch.isfinite(magnitude).all()):  # NaN has no place in a threshold: rank by the stable sort
-        return _sorted_rank_window(magnitude, drop_top, keep)
-    return top_count(magnitude, drop_top + keep) & ~top_count(magnitude, drop_top)
+    n = magnitude.shape[-1]
+    if keep <= 0 or drop_top >= n:
+        return torch.zeros(magnitude.shape, dtype=torch.bool, device=magnitude.device)
+    keys = row_keys(magnitude, descending=True)
+    if keys is None or _has_nan_key(keys, n):  # not float32 on the CPU, or a NaN: the top-k / sort route
+        if not bool(torch.isfinite(magnitude).all()):  # NaN has no place in a threshold: the stable sort
+            return _sorted_rank_window(magnitude, drop_top, keep)
+        return top_count(magnitude, drop_top + keep) & ~top_count(magnitude, drop_top)
+    high_at, low_at = n - drop_top - 1, max(n - drop_top - keep, 0)  # ascending positions of ranks
+    ordered = keys.copy()  # two partitions (SIMD in NumPy) put the two order statistics in place
+    ordered.partition(high_at, axis=-1)
+    if low_at < high_at:
+        ordered[:, :high_at].partition(low_at, axis=-1)  # the high_at smallest keys hold the other one
+    low = ordered[:, low_at, None]  # the key ranked drop_top + keep (descending)
+    high = ordered[:, high_at, None]  # the key ranked drop_top + 1
+    return torch.from_numpy((keys >= low) & (keys <= high))
+
+
+def _has_nan_key(keys: Any, n: int) -> bool:
+    """Whether :func:`row_keys` of rows of ``n`` hold a NaN (a magnitude above +inf)."""
+    return int(keys.max()) >> max(1, (n - 1).bit_length()) > 0x7F800000
+
+
+def row_keys(magnitude: torch.Tensor, descending: bool = False) -> Any:
+    """Per row of a 2-D float32 CPU tensor of magnitudes, int64 keys that order (|x|, position).
+
+    key = bits(|x|) * 2^b + position (``descending``: n - 1 - position), with b bits for a position:
+    distinct keys whose ascending order is the ascending order of magnitudes with ties by position
+    (``descending``: a stable descending sort read backwards). A NumPy array; None if not
+    applicable (another dtype or device, or rows too long for 63 bits).
+    """
+    import numpy as np
+
+    if magnitude.dtype != torch.float32 or magnitude.device.type != "cpu" or magnitude.dim() != 2:
+        return None
+    n = magnitude.shape[-1]
+    shift = max(1, (n - 1).bit_length())
+    if shift > 32:
+        return None
+    positions = np.arange(n - 1, -1, -1) if descending else np.arange(n)
+    keys = np.left_shift(magnitude.contiguous().view(torch.int32).numpy(), shift, dtype=np.int64)
+    return np.bitwise_or(keys, positions, out=keys)
+
+
+def sorted_row_keys(keys: Any) -> Any:
+    """:func:`row_keys` sorted along each row (a copy), or None if a row holds a NaN."""
+    ordered = keys.copy()
+    ordered.sort(axis=-1)  # distinct keys: any sort gives the stable order (NumPy's is SIMD)
+    return None if _has_nan_key(ordered[:, -1], keys.shape[-1]) else ordered
 
 
 def top_count(magnitude: torch.Tensor, m: int) -> torch.Tensor:
@@ -222,12 +340,22 @@ def della_probabilities(values: torch.Tensor, density: float, epsilon: float) ->
     p = density - epsilon + 2 * epsilon * rho; a row of one entry gets p = density.
     """
     n = values.shape[-1]
-    order = torch.argsort(values.abs(), dim=-1, stable=True)
-    rank = torch.empty_like(order)
-    rank.scatter_(-1, order, torch.arange(n, device=values.device).expand_as(order))
     if n == 1:
         return torch.full(values.shape, density, dtype=values.dtype, device=values.device)
-    rho = rank.to(values.dtype) / (n - 1)
+    magnitude = values.abs()
+    keys = row_keys(magnitude.view(-1, n))
+    ordered = None if keys is None else sorted_row_keys(keys)
+    if ordered is None:
+        order = torch.argsort(magnitude, dim=-1, stable=True)
+    else:  # the position of each row's i-th smallest (|x|, position)
+        order = torch.from_numpy(ordered & ((1 << max(1, (n - 1).bit_length())) - 1)).view(values.shape)
+    table = _della_table(torch.arange(n, device=values.device), n, density, epsilon, values.dtype)
+    probs = torch.empty(values.shape, dtype=values.dtype, device=values.device)
+    return probs.scatter_(-1, order, table.expand_as(probs))  # rank r gets p(r)
+
+
+def _della_table(rank: torch.Tensor, n: int, density: float, epsilon: float, dtype: torch.dtype) -> torch.Tensor:
+    rho = rank.to(dtype) / (n - 1)
     return (density - epsilon) + 2 * epsilon * rho
 
 

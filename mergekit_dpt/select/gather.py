@@ -20,16 +20,18 @@ than k), the gather is retried once with a much lower hint, then the streamed ra
 ``tests/dpt/test_topk.py`` checks every path against ``select_topk``.
 
 Host syncs. On a device every ``nonzero``, boolean index or ``int(tensor)`` waits for the stream.
-For gradients on a device the gather counts its candidates per tensor first (one sync for all
-tensors), reads them with ``nonzero_static`` at the known sizes, places the exact cut on the device
-(k-th value, ties by a cumulative count in position order) and brings back the threshold, the next
-hint and the per-tensor counts in one more sync: two per request, whatever the number of tensors
-(``tests/dpt/test_syncs.py`` counts them). Only a gather past its limit (then pruned) and the radix
-fallback sync more.
+For gradients on a device the gather reads each tensor's candidates with ``nonzero_static`` at a
+size fixed beforehand (``min(numel, limit)``), places the exact cut on the device (k-th value by
+``topk``, ties by a cumulative count in position order, the chosen positions by one more
+``nonzero_static`` of size k) and brings back the candidates' total, the threshold, the next hint and
+the per-tensor counts in one sync: one per request, whatever the number of tensors
+(``tests/dpt/test_syncs.py`` counts them). Only a hint that gathers too few or too many (then a
+retry, the pruned gather or the radix fallback) syncs more.
 """
 
 from __future__ import annotations
 
+import itertools
 import math
 import struct
 from collections.abc import Mapping, Sequence
@@ -98,7 +100,7 @@ class TopKAllocator:
 
     ``gather_factor`` and ``gather_min`` bound a gather before it is pruned (see the module
     docstring); they change the speed only, never the answer. ``few_syncs``: answer the hinted
-    gather with two host syncs per request whatever the number of tensors (default: for gradients on
+    gather with one host sync per request whatever the number of tensors (default: for gradients on
     a device such as cuda; the CPU path, with no syncs to save, avoids its second elementwise pass).
     """
 
@@ -111,8 +113,9 @@ class TopKAllocator:
         self.kdtype = key_dtype(dtypes[n] for n in self.names)
         self.hints: dict[str, float] = {}  # per request stream (saved with a training state)
         self.gather_factor, self.gather_min = gather_factor, gather_min
-        self.few_syncs = few_syncs  # None: the two-sync gather for gradients off the CPU
+        self.few_syncs = few_syncs  # None: the one-sync gather for gradients off the CPU
         self._scratch: dict[torch.dtype, torch.Tensor] = {}
+        self._layouts: dict[tuple[tuple[int, ...], torch.device], torch.Tensor] = {}
 
     def select(
         self, grads: Mapping[str, torch.Tensor | None], count: int, pool: EligiblePool, stream: str
@@ -150,48 +153,62 @@ class TopKAllocator:
 
     def _few_syncs(self, grads: Mapping[str, torch.Tensor | None], hint_key: int, count: int, pool: EligiblePool,
                    limit: int) -> tuple[Allocation, float] | int:
-        """The hinted gather in two host syncs, whatever the number of tensors (for devices, where a
-        sync stalls the stream): a counting pass (one ``tolist``), then the candidates' indices with
-        known sizes (``nonzero_static``), the exact cut on the device and one ``tolist`` of the
-        threshold, the next hint and the per-tensor counts. Returns the answer and the next hint, or
-        the number of candidates when it is not in ``[count, limit]`` (the caller falls back)."""
-        names, counts = [], []
+        """The hinted gather in one host sync, whatever the number of tensors (for devices, where a
+        sync stalls the stream). Every shape is known beforehand: each tensor's candidates are read
+        with ``nonzero_static`` at ``min(numel, limit)`` (a gather that fits the limit fits there), the
+        padding gets key -1, the exact cut is placed on the device (``topk`` for the k-th value, ties
+        by a cumulative count in position order), the chosen positions come out of one
+        ``nonzero_static`` of size ``count`` and their per-tensor counts from ``searchsorted``; one
+        ``tolist`` then brings back the candidates' total, the threshold, the next hint and those
+        counts. Returns the answer and the next hint, or the number of candidates when it is not in
+        ``[count, limit]`` (the caller falls back; what was computed on the device is dropped)."""
+        names, found, index, keys = [], [], [], []
         for name in self.names:
             grad = grads.get(name)
-            if grad is not None:
-                names.append(name)
-                counts.append(torch.count_nonzero(self._candidates(name, grad, hint_key, pool)[1]))
-        found = [int(c) for c in torch.stack(counts).tolist()] if counts else []  # sync 1
-        total = sum(found)
-        if total < count or total > limit:
-            return total
-        index, keys = [], []
-        for name, size in zip(names, found):
-            if size:
-                flat_keys, above = self._candidates(name, grads[name], hint_key, pool)  # type: ignore[arg-type]
-                where = torch.nonzero_static(above, size=size).reshape(-1)
-                index.append(where)
-                keys.append(flat_keys[where])
-        pool_keys = torch.cat(keys)  # candidates in position order
-        threshold = torch.kthvalue(pool_keys, total - count + 1).values
+            if grad is None:
+                continue
+            flat_keys, above = self._candidates(name, grad, hint_key, pool)
+            size = min(flat_keys.numel(), limit)
+            where = torch.nonzero_static(above, size=size, fill_value=-1).reshape(-1)
+            names.append(name)
+            found.append(torch.count_nonzero(above))
+            index.append(where)
+            keys.append(torch.where(where >= 0, flat_keys[where.clamp(min=0)], -1))  # padding: below any key
+        if not names:
+            return 0
+        pool_keys = torch.cat(keys)  # candidates in position order, each tensor's padding after them
+        total = torch.stack(found).sum()
+        wanted = min(max(HINT_RANK * count, count), pool_keys.numel())
+        top = torch.topk(pool_keys, wanted).values  # descending
+        threshold = top[min(count, wanted) - 1]
         above, ties = pool_keys > threshold, pool_keys == threshold
         keep = above | (ties & (torch.cumsum(ties, 0) <= count - above.sum()))  # exactly count, ties by position
-        rank = min(HINT_RANK * count, total)
-        hint = torch.kthvalue(pool_keys, total - rank + 1).values
-        kept = torch.stack([part.sum() for part in keep.split([s for s in found if s])])
-        host = torch.cat([threshold.view(1).long(), hint.view(1).long(), kept]).tolist()  # sync 2
-        positions = torch.nonzero_static(keep, size=count).reshape(-1)
+        positions = torch.nonzero_static(keep, size=count, fill_value=pool_keys.numel()).reshape(-1)
+        bounds = self._bounds([k.numel() for k in keys], positions.device)
+        kept = torch.diff(torch.searchsorted(positions, bounds))
+        hint = top[-1]
+        host = torch.cat([total.view(1).long(), threshold.view(1).long(), hint.view(1).long(), kept]).tolist()  # sync
+        if not count <= host[0] <= limit:
+            return int(host[0])
         chosen: dict[str, torch.Tensor] = {}
-        offset, start = 0, 0
-        for name, where, n_kept in zip([n for n, s in zip(names, found) if s], index, host[2:]):
+        flat_index = torch.cat(index)[positions.clamp(max=pool_keys.numel() - 1)]
+        start = 0
+        for name, n_kept in zip(names, host[3:]):
             if n_kept:
-                chosen[name] = where[positions[start : start + n_kept] - offset]
-            offset, start = offset + where.numel(), start + n_kept
-        if total >= HINT_RANK * count:
-            next_hint = _to_float(int(host[1]), self.kdtype)
+                chosen[name] = flat_index[start : start + n_kept]
+            start += n_kept
+        if host[0] >= HINT_RANK * count:
+            next_hint = _to_float(int(host[2]), self.kdtype)
         else:
             next_hint = _to_float(hint_key, self.kdtype) * HINT_BACKOFF
-        return Allocation(chosen, count, _to_float(int(host[0]), self.kdtype), True), next_hint
+        return Allocation(chosen, count, _to_float(int(host[1]), self.kdtype), True), next_hint
+
+    def _bounds(self, sizes: list[int], device: torch.device) -> torch.Tensor:
+        """``[0, cumulative sizes]`` on ``device``, made once per layout (no host-to-device copy per step)."""
+        key = (tuple(sizes), device)
+        if key not in self._layouts:
+            self._layouts[key] = torch.tensor([0, *itertools.accumulate(sizes)], device=device)
+        return self._layouts[key]
 
     def _candidates(self, name: str, grad: torch.Tensor, hint_key: int,
                     pool: EligiblePool) -> tuple[torch.Tensor, torch.Tensor]:

@@ -14,6 +14,16 @@ at it; one all-gather of the per-tensor counts of threshold-equal keys places th
 cut in global position order. Nothing but histograms and one small count matrix leaves a process:
 no gradient is gathered. The answer is that of :func:`~mergekit_dpt.select.select_topk` with
 ``TieRule.EXACT_COUNT`` on the unsharded tensors.
+
+With a ``hint`` (a magnitude believed to lie a little below the k-th largest, as DPT's per-step
+requests have: :class:`~mergekit_dpt.select.gather.TopKAllocator` explains the idea) one local pass
+gathers the eligible keys at or above it, one all-gather of per-tensor counts sizes them and, when the
+scope holds between ``count`` and ``limit`` of them, one all-gather of those few keys lets every process
+read the same threshold, the same tie counts per (tensor, process) and the same next hint: two small
+collectives and one elementwise pass instead of two histogram passes. Every key above the threshold
+and every key equal to it is at or above the hint, so the answer is the same exact one; when the hint
+was too high or too low (fewer than ``count`` or more than ``limit`` gathered) the call says so and the
+caller retries or uses the histogram passes (``ShardedTopK.gathered`` is False then, ``index`` empty).
 """
 
 from __future__ import annotations
@@ -23,6 +33,14 @@ from dataclasses import dataclass
 
 import torch
 
+from mergekit_dpt.select.gather import (
+    GATHER_FACTOR,
+    GATHER_MIN,
+    HINT_BACKOFF,
+    HINT_RANK,
+    RADIX_BACKOFF,
+    RETRY_FACTOR,
+)
 from mergekit_dpt.select.keys import exclude_ineligible, key_dtype, key_to_float, magnitude_keys
 from mergekit_dpt.select.radix import RankQuery, find_ranks, scope_sizes
 from mergekit_dpt.select.rules import TieRule, requested_rank
@@ -48,6 +66,9 @@ class ShardedTopK:
     index: Mapping[str, torch.Tensor]
     count: int
     threshold: float
+    gathered: bool = False  # answered from the hinted gather (False with ``candidates`` set: it missed)
+    candidates: int = 0  # how many keys the hinted gather found over all processes
+    next_hint: float = 0.0  # after a gather: the magnitude of the (8 count)-th largest candidate (or lower)
 
 
 def sharded_topk(
@@ -56,12 +77,27 @@ def sharded_topk(
     count: int,
     comm: Collective,
     eligible: Eligibility = None,
+    *,
+    hint: float | None = None,
+    limit: int | None = None,
 ) -> ShardedTopK:
     """The exact top ``count`` eligible coordinates by magnitude of the sharded scope ``names``.
 
     ``local[name]``: this process's part of tensor ``name`` (see the module docstring; an empty
-    tensor when it holds none). Every process must call with the same ``names`` and ``count``.
+    tensor when it holds none). Every process must call with the same ``names``, ``count``, ``hint``
+    and ``limit``. With ``hint`` > 0, the hinted gather first (module docstring; ``limit``: at most
+    this many candidates, default ``max(16 count, 65536)``), retried once with the hint / 16, then the
+    histogram passes; ``next_hint`` is what to pass next time (the same on every process).
     """
+    cap = max(GATHER_FACTOR * count, GATHER_MIN) if limit is None else limit
+    for attempt in (hint, hint * RETRY_FACTOR) if hint is not None and count > 0 else ():
+        if not attempt > 0.0:  # also catches NaN
+            break
+        found = _hinted(local, names, count, comm, eligible, attempt, cap)
+        if found.gathered:
+            return found
+        if found.candidates > cap:
+            break
     source = MappingSource(local, names)
     scopes = dict.fromkeys(names, 0)
     size = scope_sizes(source, scopes, eligible, comm.all_reduce).get(0, 0)
@@ -76,24 +112,15 @@ def sharded_topk(
         chosen = _chosen(local[name], kdtype, ans.key, quota.get(name, 0), eligible_of(eligible, name))
         if chosen.numel():
             index[name] = chosen
-    return ShardedTopK(index, min(count, size), key_to_float(ans.key, kdtype))
+    threshold = key_to_float(ans.key, kdtype)
+    return ShardedTopK(index, min(count, size), threshold, next_hint=threshold * RADIX_BACKOFF)
 
 
 def _tie_quota(names: Sequence[str], equal_here: Mapping[str, int], ties: int, comm: Collective) -> dict[str, int]:
     """How many of its threshold-equal keys this process keeps per tensor: the first ``ties`` of the
     scope's equal keys in (tensor, process) order."""
     mine = torch.tensor([equal_here.get(n, 0) for n in names], dtype=torch.int64)
-    every = comm.all_gather(mine)  # (world, tensors)
-    quota: dict[str, int] = {}
-    for j, name in enumerate(names):
-        for r, equal in enumerate(every[:, j].tolist()):
-            take = min(ties, int(equal))
-            ties -= take
-            if r == comm.rank and take:
-                quota[name] = take
-        if ties <= 0:
-            break
-    return quota
+    return _quota(names, comm.all_gather(mine), ties, comm.rank)  # (world, tensors) counts
 
 
 def _chosen(values: torch.Tensor, kdtype: torch.dtype, key: int, ties: int,
@@ -105,3 +132,65 @@ def _chosen(values: torch.Tensor, kdtype: torch.dtype, key: int, ties: int,
     if ties:
         keep[torch.nonzero(keys == key).reshape(-1)[:ties]] = True
     return torch.nonzero(keep).reshape(-1)
+
+
+
+
+def _hinted(local: Mapping[str, torch.Tensor], names: Sequence[str], count: int, comm: Collective,
+            eligible: Eligibility, hint: float, limit: int) -> ShardedTopK:
+    kdtype = key_dtype(local[n].dtype for n in names)
+    hint_key = int(torch.tensor([hint], dtype=torch.float64 if kdtype == torch.int64 else torch.float32)
+                   .view(kdtype)[0])
+    index, keys = [], []
+    for name in names:
+        flat = magnitude_keys(local[name], kdtype)
+        above = flat >= hint_key
+        mask = eligible_of(eligible, name)
+        if mask is not None:
+            above &= mask.reshape(-1)
+        where = torch.nonzero(above).reshape(-1)
+        index.append(where)
+        keys.append(flat[where])
+    sizes = comm.all_gather(torch.tensor([k.numel() for k in keys], dtype=torch.int64).cpu())  # (world, tensors)
+    total = int(sizes.sum())
+    if not count <= total <= limit:
+        return ShardedTopK({}, 0, 0.0, gathered=False, candidates=total)
+    widest = int(sizes.sum(1).max())
+    mine = torch.full((widest,), -1, dtype=torch.int64)
+    mine[: sum(k.numel() for k in keys)] = torch.cat(keys).cpu().long()
+    every = comm.all_gather(mine)  # (world, widest): each process's candidates, tensor by tensor
+    valid = torch.cat([every[r, : int(sizes[r].sum())] for r in range(every.shape[0])])
+    threshold = int(torch.kthvalue(valid, total - count + 1).values)
+    ties = count - int((valid > threshold).sum())
+    owner = torch.repeat_interleave(torch.arange(sizes.numel()), sizes.reshape(-1))  # rank * tensors + tensor
+    equal = torch.bincount(owner[valid == threshold], minlength=sizes.numel()).reshape(sizes.shape)
+    quota = _quota(names, equal, ties, comm.rank)
+    chosen = {}
+    for name, where, cand in zip(names, index, keys):
+        keep = cand > threshold
+        take = quota.get(name, 0)
+        if take:
+            keep[torch.nonzero(cand == threshold).reshape(-1)[:take]] = True
+        if bool(keep.any()):
+            chosen[name] = where[keep]
+    if total >= HINT_RANK * count:
+        next_hint = key_to_float(int(torch.kthvalue(valid, total - HINT_RANK * count + 1).values), kdtype)
+    else:
+        next_hint = hint * HINT_BACKOFF
+    return ShardedTopK(chosen, count, key_to_float(threshold, kdtype), gathered=True, candidates=total,
+                       next_hint=next_hint)
+
+
+def _quota(names: Sequence[str], every: torch.Tensor, ties: int, rank: int) -> dict[str, int]:
+    """How many threshold-equal keys ``rank`` keeps per tensor: the first ``ties`` of the scope's equal
+    keys in (tensor, process) order; ``every[r, j]``: process r's equal keys in tensor j."""
+    quota: dict[str, int] = {}
+    for j, name in enumerate(names):
+        for r, equal in enumerate(every[:, j].tolist()):
+            take = min(ties, int(equal))
+            ties -= take
+            if r == rank and take:
+                quota[name] = take
+        if ties <= 0:
+            break
+    return quota

@@ -146,12 +146,13 @@ def _check(ok: bool, name: str, value: Any, expected: str) -> None:
 
 # Sizes measured on 2 shared CPU cores (torch threads = 1); see benchmarks/results/README.md.
 MODE_SIZES: dict[str, dict[str, Any]] = {
-    # quick: the recipe chosen on the validation split (issue 17): a short joint pretraining, then fine-tunes
-    # (and DPT, same budget) of at most 3 epochs at 3e-4 that keep their best validation epoch
-    "quick": {"n_samples": 1500, "n_test": 500, "pretrain_epochs": 2, "finetune_epochs": 3, "dpt_epochs": 3,
-              "finetune_lr": 3e-4, "dpt_lr": 3e-4, "mtl_epochs": 1, "jr_epochs": 1,
+    # quick: the recipe chosen on the validation split (issue 17, addendum 4): a 1-epoch joint pretraining,
+    # then fine-tunes (and DPT, same budget) of at most 3 epochs at 1e-3 that keep their best validation
+    # epoch; batch 16 in every stage (4x the optimiser steps of batch 64 for about the same time)
+    "quick": {"n_samples": 1500, "n_test": 500, "batch_size": 16, "pretrain_epochs": 1, "finetune_epochs": 3,
+              "dpt_epochs": 3, "finetune_lr": 1e-3, "dpt_lr": 1e-3, "mtl_epochs": 1, "jr_epochs": 1,
               "analysis_k": (1.0, 10.0, 25.0, 50.0)},
-    "default": {"pretrain_epochs": 3, "finetune_lr": 3e-4, "dpt_lr": 3e-4},
+    "default": {"batch_size": 16, "pretrain_epochs": 1, "finetune_lr": 1e-3, "dpt_lr": 1e-3},  # quick's recipe
     "eth_ucy": {"stride": 4, "test_stride": 1, "pretrain_epochs": 8, "finetune_epochs": 4, "dpt_epochs": 4,
                 "mtl_epochs": 4, "finetune_lr": 1e-4, "dpt_lr": 1e-4, "jr_lr": 3e-5},
 }

@@ -195,3 +195,26 @@ def test_fsdp_world_of_one_equals_unsharded(tmp_path: Path, outside: str, monkey
             assert got.keys() == want.keys() and got.metadata() == want.metadata()
             for name in want.keys():
                 assert torch.allclose(got.get_tensor(name), want.get_tensor(name), rtol=0, atol=TOLERANCE)
+
+
+@pytest.mark.parametrize("reshard", [True, False])
+def test_last_block_keeps_its_parameters_for_backward(tmp_path: Path, reshard: bool) -> None:
+    """After forward, the default frees every block's gathered parameters but the last one's (backward
+    needs it first: freeing it would cost one more all-gather a step); ``reshard_after_forward=False``
+    keeps them all. Gathered parameters are plain tensors, freed ones DTensor shards again."""
+    import torch.distributed as dist
+    from torch import nn
+    from torch.distributed.tensor import DTensor
+
+    from mergekit_dpt.dpt.sharding import shard_module
+
+    blocks = nn.Sequential(*(nn.Linear(4, 4) for _ in range(3)))
+    dist.init_process_group("gloo", store=dist.FileStore(str(tmp_path / "store"), 1), rank=0, world_size=1)
+    try:
+        shard_module(blocks, FSDP(reshard_after_forward=reshard))
+        loss = blocks(torch.ones(2, 4)).sum()
+        sharded = [isinstance(block.weight, DTensor) for block in blocks]
+        loss.backward()
+    finally:
+        dist.destroy_process_group()
+    assert sharded == ([True, True, False] if reshard else [False, False, False])

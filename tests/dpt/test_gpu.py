@@ -142,8 +142,8 @@ def test_allocator_on_cuda_equals_select_topk(count: int) -> None:
             assert torch.equal(have.cpu(), want), (hint, name)
 
 
-def test_allocator_on_cuda_syncs_twice_per_request() -> None:
-    """Gradients on cuda take the device path by themselves: two host syncs per request."""
+def test_allocator_on_cuda_syncs_once_per_request() -> None:
+    """Gradients on cuda take the device path by themselves: one host sync per request."""
     from tests.dpt.syncs import HostSyncs
 
     gen = torch.Generator().manual_seed(0)
@@ -154,7 +154,7 @@ def test_allocator_on_cuda_syncs_twice_per_request() -> None:
     allocator.select(grads, 2000, masks.unassigned(), "t")  # no hint yet: radix selection
     with HostSyncs() as syncs:
         alloc = allocator.select(grads, 2000, masks.unassigned(), "t")
-    assert alloc.gathered and syncs.count == 2, syncs.calls
+    assert alloc.gathered and syncs.count == 1, syncs.calls
     expected = select_topk({n: g.cpu() for n, g in grads.items()}, count=2000)
     for name, g in grads.items():
         want = torch.nonzero(expected.mask(name, g.cpu()).reshape(-1)).reshape(-1)

@@ -1,4 +1,4 @@
-"""Host syncs of the per-step selection: two per request on the device path, whatever the number of
+"""Host syncs of the per-step selection: one per request on the device path, whatever the number of
 tensors (counted on the CPU with :class:`tests.dpt.syncs.HostSyncs`, which sees what would wait on a GPU)."""
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ def _setup(tensors: int) -> tuple[dict[str, torch.Tensor | None], MaskSet]:
     return grads, masks
 
 
-def test_device_path_syncs_twice_per_request_whatever_the_tensor_count() -> None:
+def test_device_path_syncs_once_per_request_whatever_the_tensor_count() -> None:
     for tensors in (3, 30):
         grads, masks = _setup(tensors)
         shapes = {n: g.shape for n, g in grads.items() if g is not None}
@@ -31,7 +31,7 @@ def test_device_path_syncs_twice_per_request_whatever_the_tensor_count() -> None
         allocator.select(grads, 500, pool, "t")  # the first request has no hint: radix selection
         with HostSyncs() as syncs:
             alloc = allocator.select(grads, 500, pool, "t")
-        assert alloc.gathered and syncs.count == 2, (tensors, syncs.calls)
+        assert alloc.gathered and syncs.count == 1, (tensors, syncs.calls)
         eligible = {n: pool.full(n) for n in shapes}
         want = select_topk({n: g for n, g in grads.items() if g is not None}, count=500, eligible=eligible)
         for name, g in grads.items():

@@ -49,7 +49,7 @@ def test_hinted_and_radix_paths_equal_select_topk(data: st.DataObject) -> None:
         limits = {"gather_factor": 1, "gather_min": data.draw(st.integers(0, 6))}
     hint = data.draw(st.sampled_from([0.0, 1e-4, 0.2, 0.3, 1.0, 2.5, 100.0]))
     answers = []
-    for few_syncs in (False, True):  # the CPU path and the device path (two host syncs), forced on the CPU
+    for few_syncs in (False, True):  # the CPU path and the device path (one host sync), forced on the CPU
         allocator = TopKAllocator(list(SHAPES), SHAPES, dict.fromkeys(SHAPES, torch.float32), **limits,
                                   few_syncs=few_syncs)
         allocator.hints["s"] = hint

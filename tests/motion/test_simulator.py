@@ -60,7 +60,7 @@ def _robot_gaps(cfg: CrowdSimConfig, episodes: int, seed: int) -> np.ndarray:
 
 
 def test_robot_controller_keeps_its_clearance() -> None:
-    robot, social = sim_preset("robot"), sim_preset("social")
+    robot, social = sim_preset("robot-ttc"), sim_preset("social")
     gaps, legacy = _robot_gaps(robot, 30, 0), _robot_gaps(social, 30, 0)
     assert len(gaps) > 1000
     # its full clearance in 90% of the steps; people walking into it (it brakes at only robot_max_accel)
@@ -72,7 +72,7 @@ def test_robot_controller_keeps_its_clearance() -> None:
 
 
 def test_robot_follows_its_own_speed_profile_without_noise() -> None:
-    cfg = sim_preset("robot")
+    cfg = sim_preset("robot-ttc")
     pos, gen = simulate(cfg, 10, np.random.default_rng(2))
     same = gen[:, 1:, 0] == gen[:, :-1, 0]
     speed = np.linalg.norm(np.diff(pos[:, :, 0], axis=1), axis=-1)[same] / cfg.dt
@@ -103,17 +103,21 @@ def _speed_behind(cfg: CrowdSimConfig, episodes: int, seed: int) -> tuple[float,
     return float(speed[robot].mean()), float(speed[person].mean())
 
 
-def test_pedestrians_react_to_the_robot_differently_than_to_each_other() -> None:
-    behind_robot, behind_person = _speed_behind(sim_preset("robot"), 40, 1)
+@pytest.mark.parametrize("preset", ["robot", "robot-ttc"])
+def test_pedestrians_react_to_the_robot_differently_than_to_each_other(preset: str) -> None:
+    behind_robot, behind_person = _speed_behind(sim_preset(preset), 40, 1)
     assert behind_robot < 0.75 * behind_person  # people slow down for the robot, not for each other
     # control: without yielders, people walk behind the same robot as behind a person
-    plain_robot, plain_person = _speed_behind(sim_preset("robot", yield_fraction=0.0), 40, 1)
+    plain_robot, plain_person = _speed_behind(sim_preset(preset, yield_fraction=0.0), 40, 1)
     assert abs(plain_robot - plain_person) < 0.1 * plain_person
 
 
 def test_social_preset_is_the_default_config_and_presets_check_names() -> None:
     assert sim_preset("social") == CrowdSimConfig()
-    assert sim_preset("robot").robot_policy == "ttc"
+    assert sim_preset("robot-ttc").robot_policy == "ttc" and sim_preset("robot").robot_policy == "route"
+    assert sim_preset("robot", robot_speed=0.5).robot_speed == 0.5
+    for name in ("robot", "robot-ttc"):  # the same pedestrians' reaction to either robot
+        assert sim_preset(name).yield_fraction == 0.8 and sim_preset(name).robot_repulsion_range == 0.8
     with pytest.raises(ParameterError, match="unknown simulator preset"):
         sim_preset("nope")
     with pytest.raises(ParameterError, match="robot_policy"):
@@ -171,7 +175,7 @@ def _acceleration_by_loop(cfg: CrowdSimConfig, pos: np.ndarray, vel: np.ndarray,
 def test_vectorised_controller_equals_the_loop_reference() -> None:
     from mergekit_dpt.motion.data.robot import robot_acceleration
 
-    cfg = sim_preset("robot")
+    cfg = sim_preset("robot-ttc")
     rng = np.random.default_rng(5)
     pos = rng.uniform(-3, 3, (12, 7, 2))  # crowded: most candidates see a person inside the horizon
     vel = rng.normal(0, 0.8, (12, 7, 2))

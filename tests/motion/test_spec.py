@@ -63,7 +63,8 @@ def test_synthetic_simulator_preset_option() -> None:
     assert spec.describe() == "synthetic:n=300,peds=4,walls=1,seed=0,sim=robot"
     assert DataSpec.from_dict(spec.to_dict()) == spec
     cfg = sim_config(spec)
-    assert (cfg.robot_policy, cfg.n_pedestrians, cfg.walls) == ("ttc", 4, True)
+    assert (cfg.robot_policy, cfg.n_pedestrians, cfg.walls) == ("route", 4, True)
+    assert sim_config(parse_data_spec("synthetic:n=300,sim=robot-ttc")).robot_policy == "ttc"
     assert "sim=" not in parse_data_spec("synthetic:300").describe()
     with pytest.raises(DataError, match="sim='teleport'"):
         parse_data_spec("synthetic:sim=teleport")

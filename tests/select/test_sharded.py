@@ -117,3 +117,43 @@ def test_only_histograms_and_counts_are_exchanged() -> None:
 def test_zero_count_selects_nothing() -> None:
     answers = ThreadWorld(2).run(lambda r, comm: sharded_topk({"a": torch.ones(3)}, ["a"], 0, comm))
     assert all(a.index == {} and a.count == 0 for a in answers)
+
+
+@pytest.mark.parametrize("world", [1, 2, 3, 5])
+@pytest.mark.parametrize("hint", [0.05, 0.6, 1.0, 1.3, 50.0])  # below, at a tie value, above the cut, too high
+@pytest.mark.parametrize("count", [1, 9, 36])
+def test_hinted_gather_equals_select_topk(world: int, hint: float, count: int) -> None:
+    """Whatever the hint (too low, at a tied magnitude, too high), the answer is the exact one; a hint
+    at or below the cut is answered by the gather, and the next hint is the same on every process."""
+    tensors = _tensors()
+    eligible = {n: torch.rand(t.shape, generator=torch.Generator().manual_seed(2)) > 0.3 for n, t in tensors.items()}
+    names = list(tensors)
+    expected = select_topk(tensors, count=count, rule=TieRule.EXACT_COUNT, eligible=eligible)
+    want = {n: torch.nonzero(expected.mask(n, t, eligible[n]).reshape(-1)).reshape(-1) for n, t in tensors.items()}
+    limit = 30  # small: a low hint gathers too many and falls back to the histogram passes
+
+    def fn(rank: int, comm: Collective) -> ShardedTopK:
+        local = {n: _shard(t, rank, world)[0] for n, t in tensors.items()}
+        elig = {n: _shard(m, rank, world)[0] for n, m in eligible.items()}
+        return sharded_topk(local, names, count, comm, elig, hint=hint, limit=limit)
+
+    answers = ThreadWorld(world).run(fn)
+    for name in names:
+        got = [ans.index[name] + _shard(tensors[name], r, world)[1] for r, ans in enumerate(answers)
+               if name in ans.index]
+        joined = torch.cat(got) if got else torch.empty(0, dtype=torch.int64)
+        assert torch.equal(joined, want[name]), (world, hint, count, name)
+    assert {a.threshold for a in answers} == {expected.threshold}
+    assert len({a.next_hint for a in answers}) == 1 and len({a.gathered for a in answers}) == 1
+    size = sum(int(m.sum()) for m in eligible.values())
+    at_or_above = sum(int(((t.abs() >= hint) & eligible[n]).sum()) for n, t in tensors.items())
+    assert answers[0].gathered == (count <= at_or_above <= limit and count <= size), (hint, at_or_above)
+
+
+def test_hinted_gather_exchanges_two_small_collectives() -> None:
+    """A hit: one all-gather of per-tensor candidate counts, one of the candidates' keys."""
+    tensors = _tensors()
+    threads = ThreadWorld(2)
+    answers = threads.run(lambda r, comm: sharded_topk({n: _shard(t, r, 2)[0] for n, t in tensors.items()},
+                                                       list(tensors), 5, comm, hint=1.0))
+    assert all(a.gathered for a in answers) and threads.calls == [2, 2]

@@ -6,9 +6,12 @@ from typing import Any
 
 from mergekit_dpt.study.results import MethodResult, StudyResult
 
-# A study of a few batches per stage (tests/study/test_pipeline.py, test_sweeps.py).
+# A study of a few batches per stage (tests/study/test_pipeline.py, test_sweeps.py). Its simulator preset and
+# learning rates are pinned (not the quick mode's, which follow the preset selection of issue 17): on 10
+# validation samples the tests need fine-tunes that beat the pretrained model, so that their deltas are not zero.
 MICRO = {"n_samples": 100, "n_test": 0, "pretrain_epochs": 1, "finetune_epochs": 1, "dpt_epochs": 2, "mtl_epochs": 1,
-         "jr_epochs": 1, "max_neighbours": 4, "batch_size": 32, "analysis_k": (1.0, 10.0, 50.0)}
+         "jr_epochs": 1, "max_neighbours": 4, "batch_size": 32, "analysis_k": (1.0, 10.0, 50.0),
+         "sim": "robot-ttc", "finetune_lr": 3e-4, "dpt_lr": 3e-4}
 
 
 def metrics(plan: float = 0.5, pred: float = 0.4, col: float = 0.1, **extra: float) -> dict[str, float]:

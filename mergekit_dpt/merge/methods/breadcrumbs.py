@@ -81,7 +81,7 @@ def breadcrumbs_prepare(delta: torch.Tensor, task: TaskTensor, p: BreadcrumbsPar
         drop_top, keep = floor_percent(n, gamma), floor_percent(n, beta)
     original = delta.clone() if p.rescale == "l1" else None
     for block in steps.row_blocks(shaped):
-        block.copy_(steps.trim(block, steps.rank_window(block, drop_top, keep)))
+        steps.keep_only_(block, steps.rank_window(block, drop_top, keep))
     return delta if original is None else delta.copy_(_l1_rescale(delta, original))
 
 

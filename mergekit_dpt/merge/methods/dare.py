@@ -43,11 +43,13 @@ def rescale_param() -> str:
 
 def dare_drop(delta: torch.Tensor, task: TaskTensor, drop_rate: float, rescale: str) -> torch.Tensor:
     """One task's delta of one tensor, dropped and rescaled in place (one draw per element)."""
-    before = float(delta.abs().sum(dtype=torch.float64)) if rescale == "l1" else 0.0
-    keep = steps.random_keep(delta.numel(), drop_rate, task.generator("dare"))
-    steps.drop_and_rescale(delta, keep.view(delta.shape), drop_rate, rescale == "inverse", out=delta)
-    if rescale == "l1":
-        after = float(delta.abs().sum(dtype=torch.float64))
+    wide = torch.empty(delta.shape, dtype=torch.float64) if rescale == "l1" else None
+    before = steps.abs_sum64(delta, wide) if wide is not None else 0.0
+    steps.random_drop_(delta, drop_rate, task.generator("dare"))  # = drop_and_rescale(random_keep(...))
+    if rescale == "inverse" and drop_rate < 1:
+        delta.div_(1.0 - drop_rate)
+    if wide is not None:
+        after = steps.abs_sum64(delta, wide)
         delta.mul_(steps.l1_rescale_factor(before, after))
     return delta
 

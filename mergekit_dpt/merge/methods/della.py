@@ -60,13 +60,16 @@ def della_prepare(delta: torch.Tensor, task: TaskTensor, p: DellaParams) -> torc
         return delta
     density, epsilon = task_value(p.density, task.task), task_value(p.epsilon, task.task)
     rows = delta.view(-1, task.shape[-1])
-    draws = torch.rand(rows.shape, generator=task.generator("della"), dtype=delta.dtype)
+    draws = steps.UniformDraws(task.generator("della"), delta.dtype)  # = torch.rand(rows.shape), block by block
     l1 = p.rescale and p.rescale_to == "l1"
     before = float(delta.abs().sum()) if l1 else 0.0
-    for block, uniform in zip(steps.row_blocks(rows), steps.row_blocks(draws)):
+    for block in steps.row_blocks(rows):
+        uniform = draws.take(block.numel()).view(block.shape)
         probs = steps.della_probabilities(block, density, epsilon)
-        kept = block / probs if p.rescale and not l1 else block
-        block.copy_(steps.trim(kept, uniform < probs))
+        keep = uniform < probs
+        if p.rescale and not l1:
+            block.div_(probs)
+        steps.keep_only_(block, keep)
     after = float(delta.abs().sum()) if l1 else 0.0
     if l1 and before >= 1e-7 and after >= 1e-7:
         delta.mul_(before / after)

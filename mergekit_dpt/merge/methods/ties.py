@@ -87,6 +87,12 @@ def ties_combine(base: torch.Tensor | None, deltas: Sequence[torch.Tensor], weig
     return elect_and_merge(deltas, weights, zero_sign(p.zero_sign, stats), p.disjoint, p.elect) * p.lam
 
 
+def zero_elections(deltas: Sequence[torch.Tensor], weights: tuple[float, ...], p: TiesParams) -> torch.Tensor:
+    """Where the elected sum is exactly 0: the only entries that take the global majority sign."""
+    voters = [d if w == 1 else d * w for d, w in zip(deltas, weights)] if p.elect == "weighted" else list(deltas)
+    return steps.elect_sign(voters) == 0
+
+
 TIES = MethodSpec(
     name="ties",
     summary="TIES-Merging: trim to the top-K%, elect the sign by mass, average the agreeing entries.",
@@ -95,6 +101,7 @@ TIES = MethodSpec(
     combine=ties_combine,
     stats=ties_stats,
     elementwise=True,
+    sign_dependent=zero_elections,
 )
 
 SPECS = (TIES,)

@@ -35,10 +35,49 @@ class TSwitchParams:
 BLOCK = 1 << 18  # entries per block: bounds the selector's temporaries; fixes the order the scale is summed in
 
 
+def switch_thresholds(delta: torch.Tensor, drop_ratio: float) -> tuple[float, float] | None:
+    """(t+, t-): T-Switch keeps x >= t+ and x <= -t- (the k-th largest positive, and the k-th
+    largest magnitude among the negatives; ``exact_ge``: ties kept); inf for an empty group.
+
+    Two order statistics of the whole tensor (the positives are its largest entries, the negatives
+    its smallest) by partitions (NumPy's are SIMD; its counts too). None for a tensor with a NaN
+    or not float32 on the CPU (then :func:`switch_keep_masks`, the radix selection).
+    """
+    import numpy as np
+
+    if delta.dtype != torch.float32 or delta.device.type != "cpu":
+        return None
+    flat = delta.reshape(-1).numpy()
+    positives, negatives = int(np.count_nonzero(flat > 0)), int(np.count_nonzero(flat < 0))
+    if int(np.count_nonzero(flat)) != positives + negatives:  # a NaN
+        return None
+    keep = 1 - Fraction(str(drop_ratio))
+    kept_pos = math.floor(positives * keep) or positives  # too few entries: keep the whole group
+    kept_neg = math.floor(negatives * keep) or negatives
+    n = flat.size
+    ordered = flat.copy()
+    high = low = math.inf
+    if kept_pos:
+        ordered.partition(n - kept_pos)
+        high = float(ordered[n - kept_pos])
+    if kept_neg:  # the negatives lie below the positive order statistic
+        part = ordered[: n - kept_pos] if kept_pos else ordered
+        part.partition(kept_neg - 1)
+        low = -float(part[kept_neg - 1])
+    return high, low
+
+
+def switch_keep(part: torch.Tensor, thresholds: tuple[float, float]) -> torch.Tensor:
+    """The entries of ``part`` T-Switch keeps, given :func:`switch_thresholds`."""
+    high, low = thresholds
+    return (part >= high) | (part <= -low)
+
+
 def switch_keep_masks(delta: torch.Tensor, drop_ratio: float, blocks: list[slice]) -> list[torch.Tensor]:
     """Per block, the entries T-Switch keeps (top (1 - r) of the positives and of the negatives).
 
     One exact selection over the whole tensor (``exact_ge``: no tie quotas), so the blocks change nothing.
+    The general route (any dtype, NaN); :func:`switch_thresholds` is the fast one.
     """
     tensors: dict[str, torch.Tensor] = {}
     eligible: dict[str, torch.Tensor] = {}
@@ -63,15 +102,24 @@ def switch_keep_masks(delta: torch.Tensor, drop_ratio: float, blocks: list[slice
 
 def tswitch_prepare(delta: torch.Tensor, task: TaskTensor, p: TSwitchParams) -> torch.Tensor:
     """Replace one task's delta of one tensor by its switched form alpha * B, in place."""
+    import numpy as np
+
     if len(task.shape) == 0:
         return delta
     blocks = [slice(i, min(i + BLOCK, delta.numel())) for i in range(0, delta.numel(), BLOCK)]
+    drop_ratio = task_value(p.drop_ratio, task.task)
+    thresholds = switch_thresholds(delta, drop_ratio)
+    masks = switch_keep_masks(delta, drop_ratio, blocks) if thresholds is None else []
     squares, nnz = 0.0, 0
-    for sl, keep in zip(blocks, switch_keep_masks(delta, task_value(p.drop_ratio, task.task), blocks)):
-        kept = steps.trim(delta[sl], keep)
-        squares += float(kept.double().square().sum())
-        nnz += int(torch.count_nonzero(kept))
-        delta[sl] = torch.sign(kept)
+    kept = torch.empty(min(BLOCK, delta.numel()), dtype=delta.dtype)
+    wide = torch.empty(kept.numel(), dtype=torch.float64)
+    for c, sl in enumerate(blocks):
+        part = delta[sl]
+        keep = switch_keep(part, thresholds) if thresholds is not None else masks[c]
+        block = steps.keep_only_(kept[: part.numel()].copy_(part), keep)
+        squares += float(wide[: part.numel()].copy_(block).square_().sum())  # = block.double().square().sum()
+        nnz += int(np.count_nonzero(block.numpy())) if thresholds is not None else int(torch.count_nonzero(block))
+        torch.sign(block, out=part)
     alpha = math.sqrt(squares / nnz) if nnz else 0.0
     return delta.mul_(alpha)
 

@@ -1,4 +1,4 @@
-"""A built-in crowd simulator: a robot ego crosses an area among pedestrians (social-force model).
+"""A built-in crowd simulator: a robot ego moves through an area among pedestrians (social-force model).
 
 Vectorised over episodes with numpy and deterministic by seed, so every command runs on a fresh
 machine without downloads. People enter at an edge of a square area and walk to a point on the
@@ -8,15 +8,20 @@ track never jumps). Each agent is pulled towards its goal at its preferred speed
 & Molnar 1995) and, with ``walls``, off the two long walls of a corridor (then people enter at its
 two open ends only: a bidirectional flow; without walls, flows cross from all four edges). Pairs of
 pedestrians walk together (shared goal, a spring that keeps them close). Agent 0 is the robot; its
-future is the expert plan. Two regimes (:data:`PRESETS`):
+future is the expert plan. Three regimes (:data:`PRESETS`):
 
 * ``social`` (the defaults of :class:`CrowdSimConfig`): the robot is steered by the pedestrians'
   social-force model at its own preferred speed, and people treat it as one of them;
-* ``robot``: the robot has a controller of its own (:mod:`mergekit_dpt.motion.data.robot`: goal-directed,
+* ``robot``: a service robot that patrols a circular route (:mod:`mergekit_dpt.motion.data.route`: pure
+  pursuit, a differential-drive base with a bounded turn rate, a safety field that slows and stops it for
+  people ahead; it never swerves), so its future curves with a turn rate seen in its past;
+* ``robot-ttc``: the robot has a controller of its own (:mod:`mergekit_dpt.motion.data.robot`: goal-directed,
   a trapezoidal speed profile, time-to-collision avoidance with a clearance it keeps, no cohesion, no
-  random force), and people react to it differently: a ``yield_fraction`` of them are pushed away from
-  it more strongly and further (anisotropically, mostly when it is ahead) and slow down when it comes
-  towards them; the others treat it as a pedestrian.
+  random force).
+
+With either controller, people react to the robot differently from how they react to each other: a
+``yield_fraction`` of them are pushed away from it more strongly and further (anisotropically, mostly
+when it is ahead) and slow down when it comes towards them; the others treat it as a pedestrian.
 """
 
 from __future__ import annotations
@@ -28,9 +33,10 @@ import numpy as np
 
 from mergekit_dpt.errors import ParameterError
 from mergekit_dpt.motion.data.robot import robot_acceleration
+from mergekit_dpt.motion.data.route import RouteRobot
 from mergekit_dpt.motion.data.samples import OBS_LEN, SEQ_LEN, MotionSamples, concat
 
-ROBOT_POLICIES = ("social", "ttc")
+ROBOT_POLICIES = ("social", "ttc", "route")
 
 
 @dataclass(frozen=True)
@@ -59,7 +65,8 @@ class CrowdSimConfig:
     goal_tolerance: float = 0.5  # a goal counts as reached within this distance (m)
     stride: int = 2  # steps between the starts of consecutive sample windows
     # the robot's controller -------------------------------------------------------------------------------
-    robot_policy: str = "social"  # "social": the pedestrians' model; "ttc": its own controller (module robot)
+    robot_policy: str = "social"  # "social": the pedestrians' model; "ttc": its own controller (module robot);
+    #   "route": a differential-drive robot tracking a circular route by pure pursuit (module route)
     robot_max_accel: float = 1.0  # ttc: acceleration / braking limit and speed profile (m/s^2; service robots
     #   such as JackRabbot or a Pepper stay within about 0.5-1.5)
     robot_relax: float = 0.3  # ttc: time to reach the chosen velocity (s)
@@ -68,6 +75,13 @@ class CrowdSimConfig:
     robot_ttc_weight: float = 2.0  # ttc: weight of the collision cost against leaving the preferred velocity
     robot_headings: int = 16  # ttc: candidate headings (x 3 speeds, + standing still)
     robot_max_turn: float = 180.0  # ttc: candidate headings lie within this angle of the goal direction (deg)
+    # route: also robot_speed (cruise), robot_max_accel, robot_clearance (half the warning strip beyond 2 r)
+    route_radius_min: float = 2.5  # route: the circular route's radius is drawn from [min, max] (m)
+    route_radius_max: float = 5.0  # route: (at most room / 2 - 1: the route stays inside the area)
+    route_lookahead: float = 1.0  # route: pure-pursuit lookahead distance along the route (m; Coulter 1992)
+    robot_max_turn_rate: float = 1.0  # route: angular velocity limit of the differential-drive base (rad/s)
+    robot_slow_distance: float = 2.0  # route: warning field: slows down for a person this close ahead (m, gap)
+    robot_stop_distance: float = 0.5  # route: protective field: stands still at this gap (m; ISO 3691-4)
     # how pedestrians react to the robot ---------------------------------------------------------------------
     yield_fraction: float = 0.0  # share of pedestrians who give the robot way (the others treat it as a person)
     robot_repulsion: float = 2.1  # yielders: strength of the robot's repulsion (m/s^2)
@@ -86,6 +100,12 @@ class CrowdSimConfig:
                 or self.robot_headings < 1 or self.robot_clearance < 0:
             raise ParameterError("robot_max_accel, robot_relax, robot_horizon and robot_repulsion_range must be "
                                  "positive, robot_headings >= 1 and robot_clearance >= 0")
+        if not 0 < self.route_radius_min <= self.route_radius_max <= self.room / 2 - 1 \
+                or min(self.route_lookahead, self.robot_max_turn_rate) <= 0 \
+                or not 0 <= self.robot_stop_distance < self.robot_slow_distance:
+            raise ParameterError("route needs 0 < route_radius_min <= route_radius_max <= room / 2 - 1, a positive "
+                                 "route_lookahead and robot_max_turn_rate, 0 <= robot_stop_distance < "
+                                 "robot_slow_distance")
         if self.n_pedestrians < 1 or self.steps < SEQ_LEN or self.substeps < 1 or self.stride < 1:
             raise ParameterError(
                 f"simulator needs n_pedestrians >= 1, steps >= {SEQ_LEN}, substeps >= 1, stride >= 1"
@@ -100,13 +120,20 @@ class CrowdSimConfig:
         return (self.steps - SEQ_LEN) // self.stride + 1
 
 
+_YIELDING: dict[str, Any] = dict(  # most people give the robot way (issue 17)
+    yield_fraction=0.8, robot_repulsion=6.0, robot_repulsion_range=0.8, robot_fov_weight=0.1, yield_slowdown=0.3)
 PRESETS: dict[str, CrowdSimConfig] = {
     "social": CrowdSimConfig(),  # the robot is one more social-force walker (the behaviour before issue 17)
-    "robot": CrowdSimConfig(  # a slow robot with its own controller, most people give it way: chosen among
-        #   candidates written down before any run, on the validation split (issue 17)
+    "robot": CrowdSimConfig(  # a service robot patrolling a circular route by pure pursuit that stops for
+        #   people ahead, most people give it way: chosen among candidates written down before any run, on the
+        #   validation split (issue 17, addendum 4: candidate c6)
+        robot_policy="route", robot_speed=0.8, robot_max_accel=0.5, robot_clearance=0.3, route_radius_min=2.5,
+        route_radius_max=5.0, route_lookahead=1.0, robot_max_turn_rate=1.0, robot_slow_distance=2.0,
+        robot_stop_distance=0.5, **_YIELDING),
+    "robot-ttc": CrowdSimConfig(  # a slow goal-directed robot with time-to-collision avoidance (the "robot"
+        #   preset of issue 17's rounds 1-3, candidate c2)
         robot_policy="ttc", robot_speed=0.6, robot_max_accel=0.5, robot_clearance=0.6, robot_horizon=4.0,
-        yield_fraction=0.8, robot_repulsion=6.0, robot_repulsion_range=0.8, robot_fov_weight=0.1,
-        yield_slowdown=0.3),
+        **_YIELDING),
 }
 
 
@@ -139,6 +166,9 @@ class _Crowd:
         self.pos = self._initial_positions(E, M)
         self.vel = np.zeros((E, M, 2))
         self.goal = self._spawn(E, M)[1]
+        self.route = RouteRobot(cfg, E, rng) if cfg.robot_policy == "route" else None
+        if self.route is not None:  # the robot starts on its route at cruise speed
+            self.pos[:, 0], self.vel[:, 0] = self.route.start_position(), self.route.velocity()
         self.gen = np.zeros((E, M), np.int64)  # bumped whenever a slot's person leaves and a new one enters
 
     def _initial_positions(self, E: int, M: int) -> np.ndarray:
@@ -176,6 +206,8 @@ class _Crowd:
         done = np.linalg.norm(self.goal - self.pos, axis=-1) < cfg.goal_tolerance  # (E, M)
         done |= (np.abs(self.pos) > cfg.room / 2 + 0.5).any(axis=-1)
         done = (done | done[:, self.partner])[:, self.leader]
+        if self.route is not None:
+            done[:, 0] = False  # the robot patrols its route for the whole episode
         if done.any():  # the person leaves; a new one enters at an edge
             start, goal = self._spawn(*done.shape)
             self.pos = np.where(done[..., None], start, self.pos)
@@ -191,6 +223,8 @@ class _Crowd:
         speed = np.linalg.norm(self.vel, axis=-1, keepdims=True)
         cap = 1.3 * self.v0[..., None]
         self.vel = np.where(speed > cap, self.vel * cap / np.maximum(speed, 1e-9), self.vel)
+        if self.route is not None:  # unicycle kinematics replace the force model for the robot
+            self.vel[:, 0] = self.route.step(self.pos, h)
         self.pos = self.pos + h * self.vel
 
     def _forces(self) -> np.ndarray:
@@ -218,7 +252,7 @@ class _Crowd:
         stretch = np.maximum(d - cfg.pair_distance, 0.0)
         force += cfg.cohesion * stretch * to_partner / np.maximum(d, 1e-6)
         noise = self.rng.normal(0.0, cfg.noise, p.shape)
-        if cfg.robot_policy == "ttc":
+        if cfg.robot_policy != "social":
             noise[:, 0] = 0.0  # the robot's own controller replaces row 0 (no random force)
         return np.asarray(force + noise)
 

@@ -45,7 +45,7 @@ class DataSpec:
     peds: int = 16  # synthetic: pedestrians in the area (besides the robot)
     walls: bool = True  # synthetic: the room's walls repel
     seed: int = 0  # synthetic: the simulator's seed
-    sim: str = "social"  # synthetic: the simulator preset (simulator.PRESETS: social, robot)
+    sim: str = "social"  # synthetic: the simulator preset (simulator.PRESETS: social, robot, robot-ttc)
     protocol: str = protocols.DEFAULT_PROTOCOL  # jrdb/jta: "dpt" (ours) or "social-transmotion" (the paper's)
 
     def __post_init__(self) -> None:
