@@ -91,10 +91,11 @@ def main() -> None:
         "read": (python_cmd(READ.format(paths=[str(p) for p in paths])), None),
         "import_torch": (python_cmd("import torch"), None),
         "read_abs": (python_cmd(FLOOR.format(paths=[str(p) for p in paths])), None),
-        "analyze": (dptmerge, None),
+        "analyze": (dptmerge, {"PYTHONSAFEPATH": "1"}),
     }
-    if args.baseline is not None:
-        contestants["analyze_baseline"] = (dptmerge, {"PYTHONPATH": str(args.baseline.resolve())})
+    if args.baseline is not None:  # PYTHONSAFEPATH: ``-m`` would otherwise put the current folder first
+        contestants["analyze_baseline"] = (dptmerge, {"PYTHONPATH": str(args.baseline.resolve()),
+                                                      "PYTHONSAFEPATH": "1"})
     runs: dict[str, list] = {name: [] for name in contestants}
     cpu: dict[str, list[float]] = {name: [] for name in contestants}
     outputs: dict[str, set[str]] = {"analyze": set(), "analyze_baseline": set()}

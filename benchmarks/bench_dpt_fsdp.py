@@ -16,7 +16,7 @@ from collections.abc import Callable
 from typing import Any
 
 import torch
-from bench_dpt import TinyLM, lm_loss, make_batches, reg_loss
+from _bench_dpt_models import TinyLM, lm_loss, make_batches, reg_loss
 
 from mergekit_dpt.dpt import DPTTrainer, StepInfo
 

@@ -65,7 +65,7 @@ PY
 
 timeout 150 python - <<'PY'
 import json, os, statistics, time, torch
-from benchmarks.bench_dpt import TinyLM, lm_loss, make_batches, reg_loss
+from benchmarks._bench_dpt_models import TinyLM, lm_loss, make_batches, reg_loss
 from mergekit_dpt.dpt import DPTTrainer
 torch.manual_seed(0)
 model = TinyLM(512, 256, 4, 32)

@@ -20,8 +20,9 @@ from __future__ import annotations
 import itertools
 import math
 import sys
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -94,7 +95,18 @@ def single_counts(sources: Sequence[ChunkedSource], names: Sequence[str], group_
     passed = _one_pass(sources, names, group_of, scope_of, luts, len(percents), progress)
     if passed is None:
         return None
-    return _finish(*passed, brackets, sizes, percents, rule)
+    with _one_thread():  # many short ops on the set-aside values: a second OpenMP thread only spins
+        return _finish(*passed, brackets, sizes, percents, rule)
+
+
+@contextmanager
+def _one_thread() -> Iterator[None]:
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
 
 
 @dataclass

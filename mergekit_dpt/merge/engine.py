@@ -16,7 +16,7 @@ passes over the inputs, tensor by tensor:
    previous one written.
 
 A written merge of an elementwise method without ``prepare`` and with a global (or no) selection
-reads, computes and writes every tensor larger than ``PIECE_NUMEL`` entries in flat pieces of that
+reads, computes and writes every tensor larger than ``pipeline.PIECE_NUMEL`` entries in flat pieces of that
 size (positional reads into reused buffers; the writer places each piece at its offset): peak
 memory is then about (tasks + 3) x 2 x the piece, flat in model size. Other methods read whole
 tensors: about (tasks + 3) x the largest tensor (inputs read ahead, inputs being merged, results)
@@ -41,7 +41,7 @@ from mergekit_dpt.errors import ParameterError
 from mergekit_dpt.merge import selection, steps
 from mergekit_dpt.merge.context import TaskTensor, TensorStats
 from mergekit_dpt.merge.finite import check_merged, shape_of
-from mergekit_dpt.merge.pipeline import PIECE, Schedule, Unit, pieces_enabled, pipeline_enabled, split
+from mergekit_dpt.merge.pipeline import Schedule, Unit, piece_numel, pieces_enabled, pipeline_enabled, split
 from mergekit_dpt.merge.plan import MergePlan, Meter, Progress, pass_bytes
 from mergekit_dpt.merge.reading import Fetched
 from mergekit_dpt.merge.selection import chunk_slices, keeps_zeros, selection_mask, shrink_to_selection
@@ -54,7 +54,6 @@ from mergekit_dpt.merge.stats import (
 )
 from mergekit_dpt.select import Selection
 
-PIECE_NUMEL = PIECE  # entries per piece of a tensor merged in pieces (rounded down to a multiple of CHUNK)
 ASYNC_NUMEL: int | None = None  # largest double-buffered tensor (None: see pipeline.Schedule)
 
 
@@ -375,7 +374,7 @@ class TensorMerger:
         while the next one is computed (``sync`` False), so the caller may write it in the background.
         Units then come in an order of their own (two of the largest are not computed back to back);
         writers place them by name and offset, so the bytes written are the same. With ``in_pieces``
-        a tensor larger than ``PIECE_NUMEL`` entries that :meth:`splittable` allows comes as flat
+        a tensor larger than ``pipeline.PIECE_NUMEL`` entries that :meth:`splittable` allows comes as flat
         pieces of that many entries (memory bounded by the piece, not the tensor; the same values).
         """
         inputs = self.plan.inputs
@@ -411,8 +410,7 @@ class TensorMerger:
 
     def _units(self, in_pieces: bool) -> list[Unit]:
         inputs = self.plan.inputs
-        chunk = selection.CHUNK
-        piece = max(chunk, PIECE_NUMEL // chunk * chunk)  # chunk boundaries of pieces = those of the tensor
+        piece = piece_numel(selection.CHUNK)
         units: list[Unit] = []
         for key in self._canonical():
             whole = not in_pieces or key not in self._merged or not self.splittable(key)

@@ -13,7 +13,13 @@ import os
 from dataclasses import dataclass
 
 MIN_CAP = 1 << 22  # tensors of up to this many entries are always double-buffered
-PIECE = MIN_CAP  # entries of one piece of a tensor merged in pieces (a multiple of selection.CHUNK)
+PIECE_NUMEL = MIN_CAP  # entries per piece of a tensor merged (or read) in pieces (rounded down to a multiple of CHUNK)
+
+
+def piece_numel(chunk: int) -> int:
+    """Entries per piece: ``PIECE_NUMEL`` rounded down to a multiple of ``chunk`` (at least one chunk), so the
+    chunk boundaries of pieces are those of the whole tensor."""
+    return max(chunk, PIECE_NUMEL // chunk * chunk)
 
 
 def pipeline_enabled() -> bool:

@@ -328,13 +328,12 @@ class TaskChunkSource:
 def _window(inputs: InputSet, prepare: Any, device: torch.device) -> int | None:
     """Entries per window when large tensors are read in windows (every task's delta of one window
     at a time: memory bounded by the window, each byte read once), or None (whole tensors)."""
-    from mergekit_dpt.merge import engine, selection
-    from mergekit_dpt.merge.pipeline import pieces_enabled
+    from mergekit_dpt.merge import selection
+    from mergekit_dpt.merge.pipeline import piece_numel, pieces_enabled
 
     if prepare is not None or not is_cpu(device) or not pieces_enabled() or not inputs.can_split():
         return None
-    chunk = selection.CHUNK
-    return max(chunk, engine.PIECE_NUMEL // chunk * chunk)
+    return piece_numel(selection.CHUNK)
 
 
 def global_selections(

@@ -11,6 +11,7 @@ import torch
 
 from mergekit_dpt.io import CheckpointWriter, open_checkpoint
 from mergekit_dpt.merge import engine, selection, write_merge
+from mergekit_dpt.merge import pipeline as merge_pipeline
 from tests.helpers import perturb, random_model, write
 
 SHAPES = {"a.embed.weight": (48, 40), "b.layers.0.mlp.weight": (40, 24), "c.norm.weight": (40,),
@@ -35,7 +36,7 @@ MODES = {"pieces": ("1", "1", "1"), "whole": ("0", "0", "0"), "pieces-seq": ("0"
 def small_pieces(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("SOURCE_DATE_EPOCH", "1700000000")
     monkeypatch.setattr(selection, "CHUNK", 64)
-    monkeypatch.setattr(engine, "PIECE_NUMEL", 256)  # the 1920-entry tensors come in 8 pieces
+    monkeypatch.setattr(merge_pipeline, "PIECE_NUMEL", 256)  # the 1920-entry tensors come in 8 pieces
 
 
 def _inputs(folder: Path, dtype: torch.dtype = torch.float32) -> tuple[Path, list[Path], dict[str, Path]]:
