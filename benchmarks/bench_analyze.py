@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
 import statistics
 import sys
@@ -84,7 +85,7 @@ def main() -> None:
     for seed, path in enumerate(paths):
         if not path.exists():
             run_measured(python_cmd(MAKE.format(n=n, tensors=args.tensors, seed=seed, path=str(path))))
-    print(f"machine: {machine()}")
+    print(f"machine: {machine()}; load average at the start: {os.getloadavg()[0]:.1f}")
     print(f"two task vectors of {n:,} float32 coordinates ({args.mib} MiB each), K = {args.k}")
     dptmerge = [sys.executable, "-m", "mergekit_dpt.cli", "analyze", *map(str, paths), "--k", args.k, "--json", "-q"]
     contestants = {
@@ -111,7 +112,9 @@ def main() -> None:
                 outputs[name].add(runs[name][-1].stdout)
     result = summarize(args, n, runs, outputs)
     result["min_cpu_s"] = {name: min(values) for name, values in cpu.items()}
-    print("CPU seconds (minima): " + ", ".join(f"{k} {v:.2f}" for k, v in result["min_cpu_s"].items()))
+    result["load_average_end"] = os.getloadavg()[0]  # other jobs on the machine skew every wall time
+    print("CPU seconds (minima): " + ", ".join(f"{k} {v:.2f}" for k, v in result["min_cpu_s"].items())
+          + f"; load average at the end: {result['load_average_end']:.1f}")
     print(json.dumps(result))
 
 

@@ -119,9 +119,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def _time_calls(trainer: DPTTrainer, work: list[float]) -> list[int]:
-    """Add the wall time of the trainer's DPT-specific calls (top-K selection, mask updates, gradient
-    masking, restoring Theta_0) to ``work[0]``, wrapping instance attributes only; returns a counter of
-    the selections that fell back to the radix path."""
+    """Add the wall time of the trainer's DPT-specific calls (a step's top-K selection with its mask
+    updates and optimiser resets, gradient masking, restoring Theta_0) to ``work[0]``, wrapping
+    instance attributes only; returns a counter of the selections that fell back to the radix path."""
     fallbacks = [0]
 
     def timed(fn: Callable[..., Any]) -> Callable[..., Any]:
@@ -134,15 +134,15 @@ def _time_calls(trainer: DPTTrainer, work: list[float]) -> list[int]:
                 work[0] += time.perf_counter() - start
         return wrapper
 
-    select = timed(trainer.allocator.select)
+    select = trainer.allocator.select
 
-    def counted(*a: Any, **k: Any) -> Any:
+    def counted(*a: Any, **k: Any) -> Any:  # a request asked alone (the batch's fallback, the CPU path)
         alloc = select(*a, **k)
         fallbacks[0] += not alloc.gathered
         return alloc
 
     trainer.allocator.select = counted  # type: ignore[method-assign]
-    trainer.masks.add = timed(trainer.masks.add)  # type: ignore[method-assign]
+    trainer.allocator.select_all = timed(trainer.allocator.select_all)  # type: ignore[method-assign]  # + masks.add
     for c in trainer.copies.values():
         c.masked.mask_gradients = timed(c.masked.mask_gradients)  # type: ignore[method-assign]
         c.masked.restore = timed(c.masked.restore)  # type: ignore[method-assign]

@@ -92,7 +92,7 @@ def _time_collectives(trainer: DPTTrainer, ddp: Any, total: list[float]) -> None
         return wrapper
 
     ddp.average_gradients = timed(ddp.average_gradients)
-    trainer.allocator.select = timed(trainer.allocator.select)  # type: ignore[method-assign]
+    trainer.allocator.select_all = timed(trainer.allocator.select_all)  # type: ignore[method-assign]
 
 
 def _state_bytes(trainer: DPTTrainer) -> int:
@@ -192,17 +192,18 @@ def compare_worker(args: argparse.Namespace) -> None:
 
 
 def _time_selection(trainer: DPTTrainer, per_step: list[float]) -> None:
-    """Add the wall time of the trainer's top-K selections to ``per_step[trainer.step]``."""
-    select = trainer.allocator.select
+    """Add the wall time of the trainer's top-K selections (a step's batch of requests, the masks'
+    update included) to ``per_step[trainer.step]``."""
+    select_all = trainer.allocator.select_all
 
     def timed(*a: Any, **k: Any) -> Any:
         start = time.perf_counter()
         try:
-            return select(*a, **k)
+            return select_all(*a, **k)
         finally:
             per_step[trainer.step] += time.perf_counter() - start
 
-    trainer.allocator.select = timed  # type: ignore[method-assign]
+    trainer.allocator.select_all = timed  # type: ignore[method-assign]
 
 
 class _FSDPProfile:

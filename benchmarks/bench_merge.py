@@ -21,7 +21,8 @@ estimate. Outputs are compared entry by entry with ours (max abs difference, ent
 Engine variants (the same merge with one feature switched off, same bytes) run as ``NAME_seq``
 (``MERGEKIT_DPT_PIPELINE=0``), ``NAME_wb`` / ``NAME_wbsync`` (write-back while writing, by
 ``posix_fadvise`` / ``fdatasync`` every 64 MiB), ``NAME_whole`` (large
-tensors merged whole) and ``ties_twopass`` (the majority sign in a pass of its own).
+tensors merged whole), ``ties_twopass`` (the majority sign in a pass of its own) and ``NAME_exactk``
+(``MERGEKIT_DPT_FOLD=sign``: the exact top-K selection passes before the merge pass, not folded).
 Prints one markdown table per size (ratios to the floor and to the peers) and writes ``--json``::
 
     python benchmarks/bench_merge.py --work /tmp/bench --json /tmp/bench/merge.json
@@ -60,6 +61,7 @@ VARIANTS = {  # the same merge with one engine feature switched off (same bytes)
     "_wbsync": ({"MERGEKIT_DPT_WRITEBACK": "fdatasync"}, ["linear", "task_arithmetic"]),
     "_whole": ({"MERGEKIT_DPT_PIECES": "0"}, ["linear", "ties"]),  # large tensors merged whole
     "_twopass": ({"MERGEKIT_DPT_FOLD": "0"}, ["ties"]),  # the majority sign in a pass of its own
+    "_exactk": ({"MERGEKIT_DPT_FOLD": "sign"}, ["ties", "sparse", "localize_stitch"]),  # top-K passes first
 }
 STARTUP = ["import_torch", "mergekit_import", "help", "start"]
 PAIRS = {"task_arithmetic": "mergekit_ta", "ties_yaml": "mergekit_ties", "dare_yaml": "mergekit_dare",

@@ -5,8 +5,9 @@
 #
 # 1. tests/dpt/test_gpu.py (every DPT trainer path on cuda: copies, masks and the reset under each
 #    outside policy, the allocation="auto" probe, resume, joint reasoning, PCGrad/CAGrad, the FSDP path
-#    as a world of one rank over nccl, the exact top-K and its two host syncs per request; skipped
-#    without CUDA), tests/dpt/test_syncs.py (the sync counts, device path forced on the CPU)
+#    as a world of one rank over nccl, the exact top-K with one host sync per request and one per
+#    DPT step's selection whatever the number of tasks; skipped without CUDA), tests/dpt/test_syncs.py
+#    (the sync counts, device path forced on the CPU)
 #    and tests/test_gpu_paths.py (merge/analyze --device cuda against the CPU, every method)
 # 2. the paper-config motion model on cuda: training throughput (pretraining, batch 64) and batch-1
 #    latency (the paper: 10.4 ms, 1.65 GFLOPs on an RTX 3090)

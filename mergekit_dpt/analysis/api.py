@@ -114,10 +114,12 @@ def analyze(
                             base=loaded.base) for v in loaded.vectors]
     pieces = plan_pieces(loaded.keys, sources[0].numel, whole_tensors=scope == "tensor")
     chunked = [ChunkedSource(s, pieces) for s in sources]
+    unchecked = [VectorSource(v.vector, loaded.keys, label=v.label, finite=False, device=where, base=loaded.base)
+                 for v in loaded.vectors]  # for the one-read path, which checks the values itself
     try:
-        counts, thresholds = _count(chunked, pieces, piece_map(pieces, group_of), piece_map(pieces, scope_of),
-                                    scope, method, percents, tie_rule, opts.progress, count_zeros,
-                                    not opts.allow_nonfinite)
+        counts, thresholds = _count(chunked, unchecked, pieces, piece_map(pieces, group_of),
+                                    piece_map(pieces, scope_of), scope, method, percents, tie_rule, opts.progress,
+                                    count_zeros, not opts.allow_nonfinite)
     finally:
         for source in chunked:
             source.close()
@@ -139,17 +141,23 @@ def analyze(
     )
 
 
-def _count(sources: Sequence[ChunkedSource], pieces: Sequence[Piece], group_of: dict[str, str],
-           scope_of: dict[str, int], scope: str, method: str, percents: Sequence[float], rule: TieRule,
-           progress: Progress | None, count_zeros: bool, finite: bool) -> tuple[_Counts, _Thresholds]:
+def _count(sources: Sequence[ChunkedSource], unchecked: Sequence[VectorSource], pieces: Sequence[Piece],
+           group_of: dict[str, str], scope_of: dict[str, int], scope: str, method: str, percents: Sequence[float],
+           rule: TieRule, progress: Progress | None, count_zeros: bool, finite: bool) -> tuple[_Counts, _Thresholds]:
     """Counts and thresholds over the pieces: one read when a sample brackets every threshold (two large
-    task vectors), else two passes when the threshold buckets are small, else three."""
+    task vectors), else two passes when the threshold buckets are small, else three. ``unchecked``: the
+    inputs as sources that do not check finiteness (the one-read path checks the values it counts)."""
     labels = [p.label for p in pieces]
     sizes = scope_sizes(sources[0], scope_of)
     fused = None
     if scope != "tensor" and method == "auto":
-        fused = single_counts(sources, labels, group_of, scope_of, sizes, percents, rule, progress, count_zeros,
-                              finite)
+        single = [ChunkedSource(u, pieces) for u in unchecked]
+        try:
+            fused = single_counts(single, labels, group_of, scope_of, sizes, percents, rule, progress, count_zeros,
+                                  finite, unchecked)
+        finally:
+            for source in single:
+                source.close()
     if fused is None and scope != "tensor" and method in ("auto", "fused"):
         fused = fused_counts(sources, labels, group_of, scope_of, sizes, percents, rule, progress, count_zeros,
                              finite=finite)

@@ -81,6 +81,9 @@ class ChunkedSource:
     def numel(self, label: str) -> int:
         return self.pieces[self._index[label]].size
 
+    def piece(self, label: str) -> Piece:
+        return self.pieces[self._index[label]]
+
     def values(self, label: str) -> torch.Tensor:
         """The flat values of piece ``label`` (on the analysis device)."""
         i = self._index[label]

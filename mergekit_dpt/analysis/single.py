@@ -1,18 +1,20 @@
 """The one-read analysis of two task vectors: a sampled bracket, then one pass that counts everything.
 
-A small strided sample of each task (1/64 of the coordinates, in runs) estimates, per scope and K,
+A small strided sample of each task (1/32 of the coordinates, in runs) estimates, per scope and K,
 the range of top-16-bit key buckets that must hold the exact threshold (a bracket several standard
 errors wide). One lookup table per task and scope maps the top 16 bits of a float32 (sign bit
 included) straight to a code: the coordinate's level (how many nested K masks hold it surely) and
-sign, or "inside some bracket". Every piece is then read once: two table lookups and one add give a
-joint index whose histogram holds every count of the coordinates outside all brackets; those inside
-one (a few percent) are kept aside. After the pass the bracket members and the counts above each
-bracket give the exact top-bits histogram around every threshold, :func:`~mergekit_dpt.select.bucket_rank`
-and :func:`~mergekit_dpt.select.resolve_bucket` decide it exactly (ties by position, as everywhere),
-and the set-aside coordinates are counted with their exact levels. The results are those of
-:func:`~mergekit_dpt.analysis.fused.fused_counts`; when a threshold falls outside its bracket (data
-the sample misrepresents) or the case is not covered (float64, other than two tasks, signs that must
-tell -0.0 apart), :func:`single_counts` returns None and the caller uses the two-pass path.
+sign, or "inside some bracket" (also every Inf and NaN). Every piece is then read once: two table
+lookups and one add give a joint index whose histogram holds every count of the coordinates outside
+all brackets; those inside one (a few percent) are kept aside, and checked to be finite. After the
+pass the bracket members and the counts above each bracket give the exact top-bits histogram around
+every threshold, :func:`~mergekit_dpt.select.bucket_rank` places it, a histogram of the members' low
+16 bits finds the exact key (the answer of :func:`~mergekit_dpt.select.resolve_bucket`, ties by
+position as everywhere), and the set-aside coordinates are counted with their exact levels. The
+results are those of :func:`~mergekit_dpt.analysis.fused.fused_counts`; when a threshold falls outside
+its bracket (data the sample misrepresents) or the case is not covered (float64, other than two
+tasks, signs that must tell -0.0 apart), :func:`single_counts` returns None and the caller uses the
+two-pass path.
 """
 
 from __future__ import annotations
@@ -31,14 +33,16 @@ import torch
 from mergekit_dpt.analysis.chunks import ChunkedSource
 from mergekit_dpt.analysis.fused import _dots
 from mergekit_dpt.analysis.overlap import Progress, Tally, _Counts, _Work
+from mergekit_dpt.checks import check_finite
 from mergekit_dpt.select import (
     RADIX_BITS,
+    BucketRank,
     TieRule,
     bucket_rank,
     keep_count,
     key_to_float,
-    resolve_bucket,
 )
+from mergekit_dpt.taskvector.source import VectorSource
 
 MIN_COORDINATES = 1 << 24  # per task: below this the two-pass path is cheap enough
 SAMPLE_EVERY = 32  # one coordinate in this many is sampled
@@ -59,35 +63,55 @@ class _Brackets:
 
 @dataclass
 class _Aside:
-    """The coordinates inside some bracket, per scope, in position order."""
+    """The coordinates inside some bracket, in position order: per task one buffer of ASIDE_LIMIT values
+    (its pages are touched only as it fills), per piece its scope, group and extent in the buffers."""
 
-    values: dict[int, list[list[torch.Tensor]]] = field(default_factory=dict)  # scope -> per task: chunks
-    groups: dict[int, list[int]] = field(default_factory=dict)  # scope -> per chunk: index into groups
+    buffers: list[torch.Tensor] = field(default_factory=lambda: [torch.empty(ASIDE_LIMIT) for _ in range(2)])
+    parts: list[tuple[int, int, int, int]] = field(default_factory=list)  # scope, group index, start, stop
     group_scope: dict[str, int] = field(default_factory=dict)
     size: int = 0
 
-    def add(self, scope: int, group: int, values: Sequence[torch.Tensor], where: torch.Tensor) -> None:
-        chunks = self.values.setdefault(scope, [[] for _ in values])
-        for t, v in enumerate(values):
-            chunks[t].append(torch.index_select(v, 0, where))
-        self.groups.setdefault(scope, []).append(group)
-        self.size += where.numel()
+    def add(self, scope: int, group: int, values: Sequence[torch.Tensor],
+            where: torch.Tensor) -> list[torch.Tensor] | None:
+        """The set-aside values of both tasks (views into the buffers), or None when they would overflow."""
+        start, stop = self.size, self.size + where.numel()
+        if stop > ASIDE_LIMIT:
+            return None
+        kept = [torch.index_select(v, 0, where, out=buf[start:stop]) for v, buf in zip(values, self.buffers)]
+        self.parts.append((scope, group, start, stop))
+        self.size = stop
+        return kept
+
+    def of_scope(self, scope: int) -> tuple[list[torch.Tensor], list[int], list[int]]:
+        """Per task the scope's values (no copy when it is the only scope), per part its group and length."""
+        parts = [part for part in self.parts if part[0] == scope]
+        if len(parts) == len(self.parts) or not parts:  # the only scope, or none of the values
+            values = [buf[: self.size if parts else 0] for buf in self.buffers]
+        else:
+            values = [torch.cat([buf[start:stop] for _, _, start, stop in parts]) for buf in self.buffers]
+        return values, [part[1] for part in parts], [part[3] - part[2] for part in parts]
 
 
 def single_counts(sources: Sequence[ChunkedSource], names: Sequence[str], group_of: Mapping[str, str],
                   scope_of: Mapping[str, int], sizes: Mapping[int, int], percents: Sequence[float],
-                  rule: TieRule, progress: Progress | None, zeros_active: bool,
-                  finite: bool) -> tuple[_Counts, list[dict[int, list[float | None]]]] | None:
-    """Counts and exact thresholds from one read of every piece, or None (use the two-pass path)."""
+                  rule: TieRule, progress: Progress | None, zeros_active: bool, finite: bool,
+                  samplers: Sequence[VectorSource]) -> tuple[_Counts, list[dict[int, list[float | None]]]] | None:
+    """Counts and exact thresholds from one read of every piece, or None (use the two-pass path).
+
+    ``sources`` and ``samplers`` (the same inputs, read piece by piece and sampled) need not check that
+    the values are finite: with ``finite`` the pass does (a NaN or Inf falls in no level: its code puts
+    it aside, and the set-aside values of every piece are checked), raising the sources' own error."""
     if len(sources) != 2 or zeros_active or not finite or sys.byteorder != "little":
         return None
     if any(s.dtype(n) != torch.float32 or s.source.device.type != "cpu" for s in sources for n in names):
         return None
     if min(sizes.values()) < MIN_COORDINATES:
         return None
+    if 8 * (len(percents) + 1) ** 2 >= 1 << 15:
+        return None  # joint indices beyond int16: too many K for one table (the two-pass path takes them)
     brackets = []
-    for src in sources:
-        found = _brackets(src, scope_of, sizes, percents, rule)
+    for src, sampler in zip(sources, samplers, strict=True):
+        found = _brackets(src, sampler, scope_of, sizes, percents, rule)
         if found is None:
             return None
         brackets.append(found)
@@ -115,43 +139,39 @@ class _Sample:
 
     estimate: np.ndarray  # float64, 65536 bins: sampled counts scaled to the tensors' sizes
     samples: int
-    runs: list[torch.Tensor] = field(default_factory=list)  # buckets of one run in VARIANCE_EVERY
+    runs: list[np.ndarray] = field(default_factory=list)  # buckets of one run in VARIANCE_EVERY
 
 
-def _sample(source: ChunkedSource, scope_of: Mapping[str, int]) -> dict[int, _Sample]:
+def _sample(source: ChunkedSource, vector: VectorSource, scope_of: Mapping[str, int]) -> dict[int, _Sample]:
     """Per scope: runs of SAMPLE_RUN entries, one every SAMPLE_RUN * SAMPLE_EVERY of each tensor.
 
-    Only small tensors and numpy arithmetic here, so no torch thread pool is woken per tensor."""
+    One read per run, then the top bits and one histogram per tensor in numpy (a torch op on a whole
+    tensor's runs would wake the thread pool for a few microseconds of work)."""
     out: dict[int, _Sample] = {}
-    vector = source.source
     scope_by_name = {p.name: scope_of[p.label] for p in source.pieces}
     for name in vector.names():
         n = vector.numel(name)
         runs = max(1, n // (SAMPLE_RUN * SAMPLE_EVERY))
-        got = [_buckets(vector.read_range(name, start, min(start + SAMPLE_RUN, n)).reshape(-1))
+        got = [vector.read_range(name, start, min(start + SAMPLE_RUN, n)).reshape(-1)
                for start in ((j * n) // runs for j in range(runs))]
-        buckets = np.concatenate([g.numpy() for g in got])
+        buckets = (np.concatenate([g.numpy() for g in got]).view(np.int32) >> 16) & 0x7FFF  # numpy: no thread pool
         scope = scope_by_name[name]
         if scope not in out:
             out[scope] = _Sample(np.zeros(_BINS), 0)
         sample = out[scope]
         sample.estimate += np.bincount(buckets, minlength=_BINS) * (n / buckets.size)
         sample.samples += buckets.size
-        sample.runs.extend(got[::VARIANCE_EVERY])
+        offsets = np.cumsum([0] + [g.numel() for g in got])
+        sample.runs.extend(buckets[offsets[j] : offsets[j + 1]].copy() for j in range(0, runs, VARIANCE_EVERY))
     return out
 
 
-def _buckets(values: torch.Tensor) -> torch.Tensor:
-    """Top 16 bits of the magnitude keys of float32 ``values`` (int32)."""
-    return torch.bitwise_right_shift(values.view(torch.int32), 16).bitwise_and_(0x7FFF)
-
-
-def _brackets(source: ChunkedSource, scope_of: Mapping[str, int], sizes: Mapping[int, int],
+def _brackets(source: ChunkedSource, sampler: VectorSource, scope_of: Mapping[str, int], sizes: Mapping[int, int],
               percents: Sequence[float], rule: TieRule) -> _Brackets | None:
     """The bracket of every (scope, K) from the sample; None when one would reach the zeros' bucket."""
     lo: dict[int, list[int]] = {}
     hi: dict[int, list[int]] = {}
-    for scope, sample in _sample(source, scope_of).items():
+    for scope, sample in _sample(source, sampler, scope_of).items():
         size = sizes[scope]
         above = torch.from_numpy(np.cumsum(sample.estimate[::-1]) * (size / sample.estimate.sum()))  # >= bucket
         weight = size / sample.samples
@@ -174,11 +194,12 @@ def _brackets(source: ChunkedSource, scope_of: Mapping[str, int], sizes: Mapping
     return _Brackets(lo, hi)
 
 
-def _design_effect(runs: Sequence[torch.Tensor], bucket: int) -> float:
+def _design_effect(runs: Sequence[np.ndarray], bucket: int) -> float:
     """How much more the share above ``bucket`` varies between runs than between independent draws
     (at least 1): the runs are contiguous, so neighbouring coordinates alike widen the bracket."""
-    counts = torch.tensor([float((r >= bucket).sum()) for r in runs], dtype=torch.float64)
-    lengths = torch.tensor([float(r.numel()) for r in runs], dtype=torch.float64)
+    lengths = np.array([r.size for r in runs], dtype=np.float64)
+    starts = np.concatenate([[0], np.cumsum(lengths[:-1])]).astype(np.int64)
+    counts = np.add.reduceat((np.concatenate(runs) >= bucket).astype(np.int64), starts).astype(np.float64)
     share = float(counts.sum() / lengths.sum())
     independent = float(lengths.sum()) * share * (1 - share)
     if independent <= 0:
@@ -193,19 +214,20 @@ def _bucket_at(above: torch.Tensor, rank: float) -> int:
 
 
 def _lut(lo: Sequence[int], hi: Sequence[int], num_k: int, task: int) -> torch.Tensor:
-    """Codes of every 16-bit pattern (sign bit on top) for task 0 or 1; inside a bracket: ``certain``."""
+    """Codes of every 16-bit pattern (sign bit on top) for task 0 or 1; inside a bracket: ``certain``.
+    (numpy: a torch op on 65536 entries would wake the thread pool.)"""
     levels = num_k + 1
     certain = levels * levels * 4  # joint indices of coordinates outside every bracket are below this
-    bucket = torch.arange(_BINS) & 0x7FFF
-    negative = (torch.arange(_BINS) >> 15).to(torch.int64)
-    level = torch.zeros(_BINS, dtype=torch.int64)
-    inside = torch.zeros(_BINS, dtype=torch.bool)
+    pattern = np.arange(_BINS, dtype=np.int64)
+    bucket, negative = pattern & 0x7FFF, pattern >> 15
+    level = np.zeros(_BINS, dtype=np.int64)
+    inside = (bucket & 0x7F80) == 0x7F80  # all exponent bits set: Inf or NaN, set aside and checked
     for low, high in zip(lo, hi):
         level += bucket > high
         inside |= (bucket >= low) & (bucket <= high)
     code = level * (levels * 4) + negative * 2 if task == 0 else level * 4 + negative
     code[inside] = certain
-    return code.to(torch.uint8 if 2 * certain < 256 else torch.int16)
+    return torch.from_numpy(code.astype(np.uint8 if 2 * certain < 256 else np.int16))
 
 
 def _one_pass(sources: Sequence[ChunkedSource], names: Sequence[str], group_of: Mapping[str, str],
@@ -230,11 +252,12 @@ def _one_pass(sources: Sequence[ChunkedSource], names: Sequence[str], group_of: 
             hists[group] = hist if group not in hists else hists[group].add_(hist)
             where = torch.from_numpy(np.flatnonzero(joint.numpy() >= certain))
             if where.numel():
-                aside.add(scope, group_index[group], values, where)
+                kept = aside.add(scope, group_index[group], values, where)
+                if kept is None:
+                    return None  # too many set aside (data the sample misrepresents): the two-pass path
+                _check_finite(kept, sources, name)
             for pair, dot in zip(pairs, dots.result()):
                 tally.add(counts.dots, pair, dot)
-            if aside.size > ASIDE_LIMIT:
-                return None
             if progress is not None:
                 progress("count", index + 1, len(names))
     for group, hist in hists.items():
@@ -243,6 +266,14 @@ def _one_pass(sources: Sequence[ChunkedSource], names: Sequence[str], group_of: 
         same = np.stack([grid[:, :, 0, 1] + grid[:, :, 1, 0], grid[:, :, 0, 0] + grid[:, :, 1, 1]], axis=-1)
         counts.pairs[0][0] += same.reshape(-1)
     return counts, aside, groups
+
+
+def _check_finite(kept: Sequence[torch.Tensor], sources: Sequence[ChunkedSource], label: str) -> None:
+    """The sources' NonFiniteError when a set-aside value (every Inf and NaN is one) is not finite."""
+    for values, src in zip(kept, sources):
+        if not np.isfinite(values.numpy()).all():  # numpy: a torch op this size would wake the thread pool
+            name = src.piece(label).name
+            check_finite(name, src.source.vector[name], src.label)  # the message counts the whole tensor
 
 
 def _joint_index(values: Sequence[torch.Tensor], luts: Sequence[torch.Tensor], work: _Work) -> torch.Tensor:
@@ -259,50 +290,58 @@ def _joint_index(values: Sequence[torch.Tensor], luts: Sequence[torch.Tensor], w
 def _finish(counts: _Counts, aside: _Aside, groups: Sequence[str], brackets: Sequence[_Brackets],
             sizes: Mapping[int, int], percents: Sequence[float],
             rule: TieRule) -> tuple[_Counts, list[dict[int, list[float | None]]]] | None:
-    """Exact thresholds from the bracket members; the set-aside coordinates counted exactly."""
+    """Exact thresholds from the bracket members (the second task on a second thread, each op on one
+    torch thread); the set-aside coordinates counted exactly."""
     levels = len(percents) + 1
     thresholds: list[dict[int, list[float | None]]] = [{}, {}]
-    exact: dict[int, list[torch.Tensor]] = {}
-    for scope, size in sizes.items():
-        chunks = aside.values.pop(scope, [[], []])
-        lengths = [c.numel() for c in chunks[0]]
-        values = [torch.cat(c) if c else torch.zeros(0) for c in chunks]
-        del chunks  # the concatenated copies replace the chunks
-        exact[scope] = []
-        for t in range(2):
-            sure = _sure_above(counts, aside.group_scope, t, scope, len(percents))
-            found = _thresholds(values[t], sure, brackets[t].lo[scope], brackets[t].hi[scope], size, percents, rule)
-            if found is None:
-                return None
-            thresholds[t][scope], level = found
-            exact[scope].append(level)
-        if lengths:
-            _add_exact(counts, values, exact[scope], aside.groups[scope], lengths, levels, groups)
+    with ThreadPoolExecutor(1, "analysis-finish") as pool:
+        for scope, size in sizes.items():
+            values, part_groups, lengths = aside.of_scope(scope)
+            sure = [_sure_above(counts, aside.group_scope, t, scope, len(percents)) for t in range(2)]
+            second = pool.submit(_thresholds, values[1], sure[1], brackets[1].lo[scope], brackets[1].hi[scope],
+                                 size, percents, rule)
+            found = [_thresholds(values[0], sure[0], brackets[0].lo[scope], brackets[0].hi[scope], size, percents,
+                                 rule), second.result()]
+            exact: list[np.ndarray] = []
+            for t, got in enumerate(found):
+                if got is None:
+                    return None
+                thresholds[t][scope], level = got
+                exact.append(level)
+            if lengths:
+                _add_exact(counts, values, exact, part_groups, lengths, levels, groups)
     return counts, thresholds
 
 
-def _add_exact(counts: _Counts, values: Sequence[torch.Tensor], exact: Sequence[torch.Tensor],
+def _add_exact(counts: _Counts, values: Sequence[torch.Tensor], exact: Sequence[np.ndarray],
                chunk_groups: Sequence[int], lengths: Sequence[int], levels: int, groups: Sequence[str]) -> None:
-    """Add the set-aside coordinates of one scope to the pair and per-group joint histograms."""
-    cell = exact[0].mul_(levels).add_(exact[1])  # level a, level b
-    pair = (cell * 2).add_(torch.signbit(values[0]) == torch.signbit(values[1]))
-    counts.pairs[0][0] += torch.bincount(pair, minlength=levels * levels * 2).numpy()
+    """Add the set-aside coordinates of one scope to the pair and per-group joint histograms (numpy
+    elementwise, torch histograms: the fastest of each on one thread)."""
+    cell = exact[0].astype(np.uint8 if 2 * levels * levels <= 256 else np.int16)
+    cell *= levels
+    cell += exact[1]  # level a, level b
+    same = np.bitwise_xor(values[0].numpy().view(np.int32), values[1].numpy().view(np.int32)) >= 0  # sign bits
+    pair = cell * 2
+    pair += same
+    counts.pairs[0][0] += torch.bincount(torch.from_numpy(pair), minlength=levels * levels * 2).numpy()
+    cells = torch.from_numpy(cell)
     start = 0
     for group, run in itertools.groupby(zip(chunk_groups, lengths), key=lambda item: item[0]):
         stop = start + sum(length for _, length in run)  # consecutive chunks of one group
-        counts.joint[groups[group]][0] += torch.bincount(cell[start:stop], minlength=levels * levels).numpy()
+        counts.joint[groups[group]][0] += torch.bincount(cells[start:stop], minlength=levels * levels).numpy()
         start = stop
 
 
 def _thresholds(values: torch.Tensor, sure: Sequence[int], los: Sequence[int], his: Sequence[int], size: int,
-                percents: Sequence[float], rule: TieRule) -> tuple[list[float | None], torch.Tensor] | None:
-    """One task and scope: per K the exact threshold, and every set-aside coordinate's level.
-    ``sure``: per K, the coordinates outside every bracket above the K's bracket."""
-    keys = values.view(torch.int32) & 0x7FFFFFFF
-    bucket = keys >> 16
-    found = torch.bincount(bucket, minlength=_BINS)
+                percents: Sequence[float], rule: TieRule) -> tuple[list[float | None], np.ndarray] | None:
+    """One task and scope: per K the exact threshold, and every set-aside coordinate's level (uint8).
+    ``sure``: per K, the coordinates outside every bracket above the K's bracket. Only 16-bit buckets
+    and the members' keys are made (the two tasks run at once: little memory each)."""
+    bits = values.numpy().view(np.int32)
+    bucket = values.numpy().view(np.int16)[1::2] & 0x7FFF  # little-endian: the high half, sign bit cleared
+    found = torch.bincount(torch.from_numpy(bucket), minlength=_BINS)
     chosen: list[int] = []
-    kept_members: list[torch.Tensor] = []
+    kept_members: list[np.ndarray] = []
     out: list[float | None] = []
     for i, percent in enumerate(percents):
         lo, hi = los[i], his[i]
@@ -313,18 +352,31 @@ def _thresholds(values: torch.Tensor, sure: Sequence[int], los: Sequence[int], h
         at = bucket_rank(hist, size, percent, rule)
         if at.bucket is None or not lo <= at.bucket <= hi:
             return None  # the sample misled the bracket
-        members = torch.nonzero(bucket == at.bucket).reshape(-1)  # ascending: ties go by position
-        key, (kept,) = resolve_bucket([keys[members]], at, rule)
+        members = np.flatnonzero(bucket == at.bucket)  # ascending: ties go by position
+        key, kept = _resolve(torch.from_numpy(bits[members] & 0x7FFFFFFF), at, rule)
         chosen.append(at.bucket)
-        kept_members.append(members[kept])
+        kept_members.append(members[kept.numpy()])
         out.append(key_to_float(key, torch.int32))
-    table = torch.zeros(_BINS, dtype=torch.int32)  # level of a bucket: the K whose chosen bucket is below it
+    level = np.zeros(bucket.shape, dtype=np.uint8)  # the K whose chosen bucket is below the coordinate's
     for b in chosen:
-        table[b + 1 :] += 1
-    level = torch.index_select(table, 0, bucket)
-    for kept in kept_members:
-        level[kept] += 1
+        level += (bucket > b).view(np.uint8)
+    for positions in kept_members:
+        level[positions] += 1
     return out, level
+
+
+def _resolve(members: torch.Tensor, at: BucketRank, rule: TieRule) -> tuple[int, torch.Tensor]:
+    """:func:`~mergekit_dpt.select.resolve_bucket` for float32 keys of one top-16-bit bucket, the
+    threshold key found from a histogram of the low 16 bits (no sort): the same key, the same kept mask."""
+    assert at.bucket is not None
+    counts = torch.bincount(members & 0xFFFF, minlength=1 << 16).flip(0).cumsum(0)  # [j]: low bits >= 65535 - j
+    j = int(torch.searchsorted(counts, torch.tensor([at.within], dtype=counts.dtype))[0])  # within-th largest
+    key = (at.bucket << 16) | (0xFFFF - j)
+    keep = members >= key if rule in (TieRule.EXACT_GE, TieRule.TIES_REFERENCE) else members > key
+    ties_left = at.k - at.above - (int(counts[j - 1]) if j else 0)
+    if rule is TieRule.EXACT_COUNT and ties_left > 0:
+        keep[torch.nonzero(members == key).reshape(-1)[:ties_left]] = True
+    return key, keep
 
 
 def _sure_above(counts: _Counts, group_scope: Mapping[str, int], task: int, scope: int, num_k: int) -> list[int]:

@@ -41,6 +41,7 @@ class TaskCopy:
     masked: MaskedParams
     sharded: bool = False  # FSDP: gradients arrive averaged over the ranks (reduce-scatter)
     peers: list[tuple[nn.Parameter, list[nn.Parameter]]] = field(default_factory=list)  # FSDP + shared
+    coupled: bool = False  # outside="shared": its forward reads parameters the other copies' steps change
 
     @torch.no_grad()
     def share(self) -> None:
@@ -88,7 +89,8 @@ def make_copies(
         scoped = {name: params[name] for name in plan.scoped}
         masked = MaskedParams(scoped, anchors, masks.masks[task], masks.counts[task])
         sched = scheduler(opt, task) if scheduler is not None else None
-        copies[task] = TaskCopy(task, module, scoped, trainable, opt, sched, masked, sharding is not None)
+        copies[task] = TaskCopy(task, module, scoped, trainable, opt, sched, masked, sharding is not None,
+                                coupled=cfg.outside is Outside.SHARED and bool(plan.outside))
     if cfg.outside is Outside.SHARED and sharding is not None:
         _link_shared(copies, plan.outside)
     return copies

@@ -42,6 +42,7 @@ trainer to free it) and the buffers.
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -52,7 +53,17 @@ import torch.distributed as dist
 from torch import nn
 
 from mergekit_dpt.errors import ParameterError
-from mergekit_dpt.select import Allocation, Collective, EligiblePool, sharded_topk
+from mergekit_dpt.select import (
+    GATHER_FACTOR,
+    GATHER_MIN,
+    Allocation,
+    Collective,
+    EligiblePool,
+    FreshRequest,
+    Request,
+    sharded_batch,
+    sharded_topk,
+)
 
 WrapPolicy = Callable[[str, nn.Module], bool]  # (qualified name, module) -> wrap it in its own FSDP unit
 
@@ -202,11 +213,12 @@ class ShardedAllocator:
     """The trainer's allocator over local shards: the same ``select`` as ``TopKAllocator`` (exact
     top-k, ties by global position), answered by :func:`mergekit_dpt.select.sharded_topk`: first its
     hinted gather (one local pass, two small all-gathers) with the stream's hint, retried once lower,
-    then the histogram passes. Hints are the same on every rank (derived from all-gathered keys)."""
+    then the histogram passes. Hints are the same on every rank (derived from all-gathered keys).
+    :meth:`select_all` answers a step's new coordinates of every task in one batch (two all-gathers)."""
 
     def __init__(self, names: Sequence[str], shapes: Mapping[str, torch.Size], device: torch.device) -> None:
         self.names, self.shapes = list(names), dict(shapes)
-        self.comm = collective(device)
+        self.comm, self.device = collective(device), device
         self.hints: dict[str, float] = {}  # per request stream (saved with a training state)
 
     def select(self, grads: Mapping[str, torch.Tensor | None], count: int, pool: EligiblePool,
@@ -214,13 +226,33 @@ class ShardedAllocator:
         if count <= 0:
             return Allocation({}, 0, 0.0, True)
         masks = {n: pool.full(n) for n in self.names}
-        device = next(iter(masks.values())).device
-        values = {n: local(g).detach().float() if (g := grads.get(n)) is not None
-                  else torch.zeros(self.shapes[n], device=device) for n in self.names}
+        values = self._values(grads, next(iter(masks.values())).device)
         hint = self.hints.get(stream, 0.0)
         found = sharded_topk(values, self.names, count, self.comm, masks, hint=hint)  # on the shards' device
         self.hints[stream] = found.next_hint
         return Allocation(dict(found.index), found.count, found.threshold, found.gathered)
+
+    def select_all(self, requests: Sequence[Request], apply: Callable[[Request, Allocation], None]) -> None:
+        """``requests`` in order, each after ``apply`` recorded the earlier answers. A leading run of
+        fresh requests with hints (every task's new coordinates of a step, without forced overlap) is
+        answered by :func:`mergekit_dpt.select.sharded_batch` in two all-gathers for all of them; the
+        rest (forced overlap, a hint that does not settle) one by one with :meth:`select`."""
+        fresh = list(itertools.takewhile(lambda r: r.fresh and r.count > 0, requests))
+        answers = []
+        if len(fresh) > 1:
+            batch = [FreshRequest(self._values(r.grads, self.device), r.count, r.pool.full,  # masks made lazily
+                                  self.hints.get(r.stream, 0.0), max(GATHER_FACTOR * r.count, GATHER_MIN))
+                     for r in fresh]
+            answers = sharded_batch(batch, self.names, self.comm)
+        for req, found in zip(requests, answers):
+            self.hints[req.stream] = found.next_hint
+            apply(req, Allocation(dict(found.index), found.count, found.threshold, True))
+        for req in requests[len(answers):]:
+            apply(req, self.select(req.grads, req.count, req.pool, req.stream))
+
+    def _values(self, grads: Mapping[str, torch.Tensor | None], device: torch.device) -> dict[str, torch.Tensor]:
+        return {n: local(g).detach().float() if (g := grads.get(n)) is not None
+                else torch.zeros(self.shapes[n], device=device) for n in self.names}
 
 
 @torch.no_grad()

@@ -7,15 +7,15 @@ The algorithm (the hinted gather, falling back to the streamed radix selection) 
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping, Sequence
 from typing import Protocol
 
 import torch
 
-from mergekit_dpt.select import Allocation, TopKAllocator
+from mergekit_dpt.select import Allocation, Request, TopKAllocator
 from mergekit_dpt.select import EligiblePool as Pool
 
-__all__ = ["Allocation", "Allocator", "Pool", "TopKAllocator"]
+__all__ = ["Allocation", "Allocator", "Pool", "Request", "TopKAllocator"]
 
 
 class Allocator(Protocol):
@@ -25,4 +25,8 @@ class Allocator(Protocol):
     hints: dict[str, float]
 
     def select(self, grads: Mapping[str, torch.Tensor | None], count: int, pool: Pool, stream: str) -> Allocation:
+        ...
+
+    def select_all(self, requests: Sequence[Request], apply: Callable[[Request, Allocation], None]) -> None:
+        """Answer ``requests`` in order, each seeing what ``apply`` recorded of the earlier ones."""
         ...

@@ -21,75 +21,11 @@ from mergekit_dpt.errors import OutputError, ParameterError, format_names
 from mergekit_dpt.io import atomic, ownership
 from mergekit_dpt.io.info import TensorInfo
 from mergekit_dpt.io.locate import SAFE_INDEX, WEIGHT_SUFFIXES
-from mergekit_dpt.io.plan import assign_shards, data_layout, reserve_size, shard_names
-from mergekit_dpt.io.rawio import byte_view, copy_range, require_little_endian, write_all
-from mergekit_dpt.io.safetensors_format import encode_header, pack_header
+from mergekit_dpt.io.plan import assign_shards, shard_names
+from mergekit_dpt.io.rawio import byte_view, require_little_endian
+from mergekit_dpt.io.shardfile import ShardFile
 from mergekit_dpt.io.sidefiles import check_copy_files, check_extra_files, copy_durable, write_durable
 from mergekit_dpt.io.sizes import format_size, parse_size
-from mergekit_dpt.io.writeback import Writeback
-
-_CREATE = os.O_RDWR | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0)
-
-
-class _Shard:
-    """One safetensors file being written at planned offsets (the header is written last)."""
-
-    def __init__(self, path: Path, infos: Sequence[TensorInfo], metadata: Mapping[str, str]) -> None:
-        self.path = path
-        self.entries = data_layout(infos)
-        self.data_len = sum(info.nbytes for info in infos)
-        self.reserved = reserve_size(len(encode_header(self.entries, metadata)))
-        self.fd = _create(path, self.data_start + self.data_len)
-        self.writeback = Writeback()
-
-    @property
-    def data_start(self) -> int:
-        return 8 + self.reserved
-
-    def write(self, name: str, data: memoryview, offset: int = 0) -> None:
-        """``data`` at byte ``offset`` of tensor ``name``'s planned place."""
-        start = self.data_start + self.entries[name].begin + offset
-        write_all(self.fd, data, start)
-        self.writeback.wrote(self.fd, start, len(data))
-
-    def finish(self, metadata: Mapping[str, str]) -> None:
-        """Write the header (moving the data if it outgrew its room), fsync and close."""
-        header = encode_header(self.entries, metadata)
-        if len(header) > self.reserved:
-            self._relocate(len(header))
-        write_all(self.fd, memoryview(pack_header(header, self.reserved)), 0)
-        os.fsync(self.fd)  # the durability point: every byte, whatever write-back started earlier
-        self.close()
-
-    def _relocate(self, json_length: int) -> None:
-        """Copy the data into a fresh file with a larger header room (slow, but always correct)."""
-        reserved = reserve_size(json_length)
-        new_path = atomic.temp_sibling(self.path)
-        new_fd = _create(new_path, 8 + reserved + self.data_len)
-        try:
-            copy_range(self.fd, new_fd, self.data_len, self.data_start, 8 + reserved)
-            os.replace(new_path, self.path)
-        except BaseException:
-            os.close(new_fd)
-            atomic.discard(new_path)
-            raise
-        os.close(self.fd)
-        self.fd, self.reserved = new_fd, reserved
-
-    def close(self) -> None:
-        if self.fd >= 0:
-            os.close(self.fd)
-            self.fd = -1
-
-
-def _create(path: Path, size: int) -> int:
-    fd = os.open(path, _CREATE, 0o666)
-    try:
-        os.ftruncate(fd, size)
-    except BaseException:
-        os.close(fd)
-        raise
-    return fd
 
 
 class CheckpointWriter:
@@ -142,8 +78,8 @@ class CheckpointWriter:
         self._state = "new"
         self._temp: Path | None = None
         self._created: list[Path] = []
-        self._shards: list[_Shard] = []
-        self._shard_of: dict[str, _Shard] = {}
+        self._shards: list[ShardFile] = []
+        self._shard_of: dict[str, ShardFile] = {}
         self._written: set[str] = set()
         self._parts: dict[str, int] = {}  # elements written so far of tensors written in parts
         self._lock = -1
@@ -191,7 +127,7 @@ class CheckpointWriter:
             else:
                 paths = [self._temp]
             for shard_path, infos in zip(paths, self._groups):
-                shard = _Shard(shard_path, infos, self._metadata)
+                shard = ShardFile(shard_path, infos, self._metadata)
                 self._shards.append(shard)
                 self._shard_of.update(dict.fromkeys((i.name for i in infos), shard))
             if not self._folder:
@@ -257,11 +193,16 @@ class CheckpointWriter:
         if values.dtype != info.dtype or positions.numel() != values.numel() or (
                 positions.numel() and not 0 <= int(positions.min()) <= int(positions.max()) < info.numel):
             raise ParameterError(f"{self.path}: a patch of tensor {name!r} does not fit its spec")
-        raw = byte_view(cpu_contiguous(values.reshape(-1), name))
-        size = info.dtype.itemsize
+        flat = cpu_contiguous(values.reshape(-1), name)
+        if positions.numel() == 0:
+            return
+        order = torch.argsort(positions.reshape(-1))
+        where, flat = positions.reshape(-1)[order], flat[order]
         try:
-            for i, position in enumerate(positions.tolist()):
-                self._shard_of[name].write(name, raw[i * size:(i + 1) * size], position * size)
+            if int(where[-1]) - int(where[0]) + 1 == where.numel():  # one run: one write
+                self._shard_of[name].write(name, byte_view(flat.contiguous()), int(where[0]) * info.dtype.itemsize)
+            else:
+                self._shard_of[name].scatter(name, where, flat)
         except OSError as exc:
             raise _write_error(self.path, exc, f" (tensor {name!r})") from exc
 
@@ -383,7 +324,7 @@ def _check_metadata(metadata: Mapping[str, str]) -> dict[str, str]:
     return dict(metadata)
 
 
-def _index_json(shards: Sequence[_Shard]) -> bytes:
+def _index_json(shards: Sequence[ShardFile]) -> bytes:
     weight_map = {name: s.path.name for s in shards for name in s.entries}
     document = {
         "metadata": {"total_size": sum(s.data_len for s in shards)},

@@ -5,6 +5,8 @@ passes over the inputs, tensor by tensor:
 
 1. a global top-K selection per task (if the method asks for one): one :func:`select_scoped`
    call, exact (a sampled pass and a gathering pass for float32, whatever the number of tasks);
+   a written elementwise merge folds it into the merge pass instead (a sampled pass brackets each
+   threshold; the entries inside a bracket are held and patched at the end: :mod:`.topfold`);
 2. the TIES majority sign (if asked for): one pass, unless the merge is written and the method says
    which entries depend on the sign (``MethodSpec.sign_dependent``): the merge pass then counts the
    elected signs itself and the few dependent entries are patched at the end (:mod:`.majority`);
@@ -30,51 +32,43 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from typing import Any
 
 import torch
 
-from mergekit_dpt.checks import all_finite
 from mergekit_dpt.devices import DeviceBuffers, is_cpu
 from mergekit_dpt.errors import ParameterError
 from mergekit_dpt.merge import selection, steps
 from mergekit_dpt.merge.context import TaskTensor, TensorStats
 from mergekit_dpt.merge.finite import check_merged, shape_of
+from mergekit_dpt.merge.folding import Folds, Patch, can_fold, can_fold_topk
+from mergekit_dpt.merge.passdata import Piece, Read
 from mergekit_dpt.merge.pipeline import Schedule, Unit, piece_numel, pieces_enabled, pipeline_enabled, split
 from mergekit_dpt.merge.plan import MergePlan, Meter, Progress, pass_bytes
 from mergekit_dpt.merge.reading import Fetched
 from mergekit_dpt.merge.selection import chunk_slices, keeps_zeros, selection_mask, shrink_to_selection
-from mergekit_dpt.merge.stats import (
-    MAJORITY,
-    Request,
-    Statistics,
-    global_selections,
-    tensor_selections,
-)
+from mergekit_dpt.merge.stats import MAJORITY, Request, Statistics, global_selections, tensor_selections
+from mergekit_dpt.merge.topfold import plan_fold
 from mergekit_dpt.select import Selection
 
+__all__ = ["Piece", "Read", "TensorMerger", "can_fold", "compute_statistics"]
+
 ASYNC_NUMEL: int | None = None  # largest double-buffered tensor (None: see pipeline.Schedule)
-
-
-def can_fold(plan: MergePlan) -> bool:
-    """Whether the merge pass itself can collect the TIES majority sign (see :mod:`.majority`)."""
-    from mergekit_dpt.merge.majority import fold_enabled
-
-    spec, request = plan.spec, plan.request()
-    return (request.majority_sign and spec.sign_dependent is not None and spec.elementwise and fold_enabled()
-            and plan.tensor_params is None and is_cpu(plan.device) and (request.top_k is None or request.trim))
 
 
 def compute_statistics(plan: MergePlan, progress: Progress | None = None, fold: bool = False) -> Statistics:
     """The whole-model statistics the method asks for (streaming passes; none for most methods).
 
-    ``fold``: leave the majority sign to the merge pass (:meth:`TensorMerger.start_fold`)."""
+    ``fold``: leave what can be folded to the merge pass (:meth:`TensorMerger.start_fold`)."""
     request = plan.request()
     stats = Statistics({}, {}, {})
     inputs = plan.inputs
     top_k = request.top_k
-    if top_k is not None and top_k.scope == "global":
+    folded = plan_fold(top_k, inputs) if fold and top_k is not None and can_fold_topk(plan) else None
+    if folded is not None:  # provisional selections, resolved by the merge pass (see .topfold)
+        stats.selections, stats.folded = {top_k.label: folded.provisional}, folded  # type: ignore[union-attr]
+    elif top_k is not None and top_k.scope == "global":
         meter = Meter(progress, "statistics", 2 * pass_bytes(inputs), 2 * len(inputs.keys) * inputs.num_tasks)
         stats.selections = {top_k.label: global_selections(top_k, inputs, plan.spec.prepare, plan.params,
                                                            plan.seed, meter, plan.device)}
@@ -87,28 +81,6 @@ def compute_statistics(plan: MergePlan, progress: Progress | None = None, fold: 
             meter(merger.bytes_of(key))
         stats.sums = {MAJORITY: total}
     return stats
-
-
-@dataclass
-class _Read:
-    """One tensor as the engine hands it to a method: flat, compute dtype, in reused buffers."""
-
-    base: torch.Tensor
-    deltas: list[torch.Tensor]  # masked, prepared, trimmed (when asked)
-    eligible: list[torch.Tensor | None]  # the DPT masks
-    selections: list[Selection] | None  # the top-K selection of each task, if asked for
-    chunk0: int = 0  # the index of the first chunk (a piece of a tensor starts at chunk0 * CHUNK)
-
-
-@dataclass(frozen=True)
-class Piece:
-    """One value the merge pass hands to a writer: a whole tensor (``start`` None) or flat entries
-    ``[start, start + value.numel())`` of it. ``sync``: the value is overwritten by the next one."""
-
-    name: str
-    value: torch.Tensor
-    start: int | None
-    sync: bool
 
 
 class TensorMerger:
@@ -125,14 +97,14 @@ class TensorMerger:
         self.nonfinite: dict[str, dict[str, Any]] = {}  # --allow-nonfinite: tensor -> counts and cause
         self.host_combined: set[str] = set()  # cpu_only methods whose combine ran on the CPU (--device cuda)
         self._merged = set(plan.inputs.keys)
-        self.fold: Any = None  # a majority.MajorityFold collecting the TIES majority sign while merging
+        self.fold: Folds | None = None  # statistics collected while merging (see .folding)
         self._parts: dict[tuple[str, bool], int] = {}  # non-finite counts of tensors merged in pieces
 
     def bytes_of(self, key: str) -> int:
         inputs = self.plan.inputs
         return inputs.base_nbytes(key) + sum(inputs.task_nbytes(t, key) for t in range(inputs.num_tasks))
 
-    def read(self, key: str, fetched: Fetched | None = None, span: tuple[int, int] | None = None) -> _Read:
+    def read(self, key: str, fetched: Fetched | None = None, span: tuple[int, int] | None = None) -> Read:
         """theta_0 and every task's delta of ``key``: masked, prepared, and trimmed if the method asks."""
         if span is not None:
             return self._read_span(key, span, fetched)
@@ -154,13 +126,15 @@ class TensorMerger:
             base = self._dev.upload("base", base)
             masks = [None if m is None else self._dev.upload(f"mask{t}", m) for t, m in enumerate(masks)]
         selections = self._selections(key, deltas, masks)
+        if self.fold is not None:
+            self.fold.before_trim(key, 0, base, deltas, masks)
         if selections is not None and self._request(key).trim:
             for t, delta in enumerate(deltas):
                 for c, sl in enumerate(chunk_slices(delta.numel())):
                     shrink_to_selection(selections[t], t, key, c, delta[sl])
-        return _Read(base, deltas, masks, selections)
+        return Read(base, deltas, masks, selections)
 
-    def _read_span(self, key: str, span: tuple[int, int], fetched: Fetched | None) -> _Read:
+    def _read_span(self, key: str, span: tuple[int, int], fetched: Fetched | None) -> Read:
         """Entries ``span`` of what :meth:`read` gives (an elementwise method without ``prepare`` and
         with a global or no selection: see :meth:`splittable`)."""
         inputs, (start, stop) = self.plan.inputs, span
@@ -177,11 +151,13 @@ class TensorMerger:
             deltas.append(delta)
         selections = self._selections(key, deltas, masks)
         chunk0 = start // selection.CHUNK
+        if self.fold is not None:
+            self.fold.before_trim(key, start, base, deltas, masks)
         if selections is not None and self._request(key).trim:
             for t, delta in enumerate(deltas):
                 for c, sl in enumerate(chunk_slices(delta.numel())):
                     shrink_to_selection(selections[t], t, key, chunk0 + c, delta[sl])
-        return _Read(base, deltas, masks, selections, chunk0)
+        return Read(base, deltas, masks, selections, chunk0)
 
     def splittable(self, key: str) -> bool:
         """Whether ``key`` may be merged in pieces (exactly the same result: see the module docstring)."""
@@ -213,32 +189,17 @@ class TensorMerger:
         return float(on_device) if on_device is not None else total
 
     def start_fold(self) -> None:
-        """Collect the majority sign during the merge pass (the statistics were computed with ``fold``);
-        tensors are merged with a provisional sign until :meth:`finish_fold`."""
-        from mergekit_dpt.merge.majority import MajorityFold
+        """Fold the statistics the method asks for into the merge pass (the statistics were computed
+        with ``fold``): tensors are merged provisionally until :meth:`finish_fold`."""
+        self.fold = Folds(self, self.stats.folded)
 
-        params, weights = self.plan.params, self.plan.weights
-        dependent = self.plan.spec.sign_dependent
-        if dependent is None:  # pragma: no cover - can_fold checks it
-            raise ParameterError(f"method {self.plan.spec.name!r} cannot fold its majority sign")
-        self.fold = MajorityFold(weights, lambda deltas: dependent(deltas, weights, params))
-
-    def finish_fold(self) -> Iterator[tuple[str, torch.Tensor, torch.Tensor]]:
-        """Set the majority sign; (name, flat positions, values in the output dtype) of every entry
-        whose merged value depends on it, aliases included (to be patched into the output)."""
+    def finish_fold(self) -> Iterator[Patch]:
+        """Resolve the folded statistics; (name, flat positions, values in the output dtype) of every
+        entry whose merged value differs from the provisional one, aliases included (to be patched)."""
         fold, self.fold = self.fold, None
-        if fold is None:
-            return
-        self.stats.sums[MAJORITY] = fold.total
-        inputs = self.plan.inputs
-        for key, positions, base, deltas in fold.entries():
-            stats = TensorStats(key, inputs.shape(key), (), self._majority())
-            merged = torch.add(self._combine(key, base, deltas, stats), base)
-            if not all_finite(merged):
-                self._check_finite(key, merged, [base, *deltas], None)
-            values = merged.to(self.plan.output_dtype(key))
-            for name in (key, *sorted(a for a, c in inputs.aliases.items() if c == key)):
-                yield name, positions, values
+        if fold is not None:
+            yield from fold.finish()
+            self.stats.folded = None
 
     def _request(self, key: str) -> Request:
         """What the method asks for tensor ``key`` (the plan's request unless parameters vary by tensor)."""
@@ -261,7 +222,7 @@ class TensorMerger:
             self._cache[key] = tensor_selections(top_k, key, deltas, masks)
         return self._cache[key]
 
-    def _masks(self, key: str, read: _Read, c: int, sl: slice) -> list[torch.Tensor]:
+    def _masks(self, key: str, read: Read, c: int, sl: slice) -> list[torch.Tensor]:
         """The keep-masks of chunk ``c`` (valid until the next chunk)."""
         out = []
         trim = self._request(key).trim
@@ -281,11 +242,11 @@ class TensorMerger:
     def _majority(self) -> float:
         return self.stats.majority_sign() if self.request.majority_sign else 0.0
 
-    def _stats(self, key: str, read: _Read, c: int, sl: slice) -> TensorStats:
+    def _stats(self, key: str, read: Read, c: int, sl: slice) -> TensorStats:
         masks = self._masks(key, read, c, sl) if self._request(key).masks else ()
         return TensorStats(key, self.plan.inputs.shape(key), masks, self._majority())
 
-    def _whole_stats(self, key: str, read: _Read) -> TensorStats:
+    def _whole_stats(self, key: str, read: Read) -> TensorStats:
         shape = self.plan.inputs.shape(key)
         masks: list[torch.Tensor] = []
         if self._request(key).masks:
@@ -309,7 +270,8 @@ class TensorMerger:
             for c, sl in enumerate(chunk_slices(out.numel())):
                 deltas = [d[sl] for d in read.deltas]
                 if self.fold is not None:
-                    self.fold.observe(key, read.chunk0 * selection.CHUNK + sl.start, read.base[sl], deltas)
+                    self.fold.observe(key, read.chunk0 * selection.CHUNK + sl.start, sl, read.base[sl], deltas,
+                                      [None if m is None else m[sl] for m in read.eligible])
                 part = self._combine(key, read.base[sl], deltas, self._stats(key, read, c, sl))
                 torch.add(part, read.base[sl], out=out[sl])
         else:

@@ -15,7 +15,7 @@ the base is +-0.0. On the 220M Llama about 500 entries in 100 tensors are kept.
 from __future__ import annotations
 
 import os
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import torch
@@ -29,50 +29,98 @@ def fold_enabled() -> bool:
 
 
 @dataclass
-class Held:
-    """The entries of one tensor whose merged value may depend on the majority sign."""
+class Entries:
+    """Held entries of one tensor, in position order (see :meth:`HeldSet.joined`)."""
 
-    positions: list[torch.Tensor] = field(default_factory=list)  # flat int64 positions
+    positions: torch.Tensor  # flat int64 positions, ascending
+    base: torch.Tensor
+    deltas: list[torch.Tensor]  # one per task: untrimmed where ``topk``, else as trimmed
+    eligible: list[torch.Tensor] | None  # each task's DPT mask at those entries (None: no masks)
+    topk: torch.Tensor  # bool: held by a top-K bracket (its deltas are untrimmed)
+
+
+@dataclass
+class _Parts:
+    positions: list[torch.Tensor] = field(default_factory=list)
     base: list[torch.Tensor] = field(default_factory=list)
-    deltas: list[list[torch.Tensor]] = field(default_factory=list)  # one list of values per task, per chunk
+    deltas: list[list[torch.Tensor]] = field(default_factory=list)  # per add: one tensor per task
+    eligible: list[list[torch.Tensor] | None] = field(default_factory=list)
+    topk: list[torch.Tensor] = field(default_factory=list)
 
-    def joined(self) -> tuple[torch.Tensor, torch.Tensor, list[torch.Tensor]]:
-        tasks = len(self.deltas[0])
-        return (torch.cat(self.positions), torch.cat(self.base),
-                [torch.cat([chunk[t] for chunk in self.deltas]) for t in range(tasks)])
+
+class HeldSet:
+    """Entries whose merged value is decided after the merge pass (the folded TIES majority sign,
+    the folded global top-K), kept aside per tensor; one mechanism for both kinds."""
+
+    def __init__(self) -> None:
+        self._held: dict[str, _Parts] = {}
+        self.count = 0
+
+    def add(self, key: str, index: torch.Tensor, offset: int, base: torch.Tensor, deltas: list[torch.Tensor],
+            eligible: list[torch.Tensor | None] | None, topk: bool) -> None:
+        """Hold entries ``index`` of a flat piece of ``key`` starting at entry ``offset``."""
+        if not index.numel():
+            return
+        parts = self._held.setdefault(key, _Parts())
+        parts.positions.append(index + offset)
+        parts.base.append(base[index].clone())
+        parts.deltas.append([d[index].clone() for d in deltas])
+        masks = None if eligible is None or all(m is None for m in eligible) else [
+            torch.ones(index.numel(), dtype=torch.bool) if m is None else m[index] for m in eligible]
+        parts.eligible.append(masks)
+        parts.topk.append(torch.full((index.numel(),), topk, dtype=torch.bool))
+        self.count += int(index.numel())
+
+    def keys(self) -> list[str]:
+        return sorted(self._held)
+
+    def joined(self, key: str) -> Entries | None:
+        parts = self._held.get(key)
+        if parts is None:
+            return None
+        positions = torch.cat(parts.positions)
+        order = torch.argsort(positions)
+        tasks = len(parts.deltas[0])
+        masked = any(m is not None for m in parts.eligible)
+        eligible = None
+        if masked:
+            eligible = [torch.cat([m[t] if m is not None else torch.ones(p.numel(), dtype=torch.bool)
+                                   for m, p in zip(parts.eligible, parts.positions)])[order] for t in range(tasks)]
+        return Entries(positions[order], torch.cat(parts.base)[order],
+                       [torch.cat([d[t] for d in parts.deltas])[order] for t in range(tasks)], eligible,
+                       torch.cat(parts.topk)[order])
 
 
 class MajorityFold:
     """Counts the elected signs of the merge pass and holds the sign-dependent entries."""
 
     def __init__(self, weights: tuple[float, ...],
-                 dependent: Callable[[list[torch.Tensor]], torch.Tensor]) -> None:
+                 dependent: Callable[[list[torch.Tensor], torch.Tensor], torch.Tensor],
+                 held: HeldSet | None = None) -> None:
         self.weights = weights
-        self.dependent = dependent  # (trimmed deltas of a chunk) -> bool mask of sign-dependent entries
+        self.dependent = dependent  # (trimmed deltas of a chunk, elected sign) -> bool mask of sign-dependent entries
         self.total = 0.0
-        self.held: dict[str, Held] = {}
+        self.held = held if held is not None else HeldSet()
 
-    def observe(self, key: str, offset: int, base: torch.Tensor, deltas: list[torch.Tensor]) -> None:
-        """One chunk of tensor ``key`` (flat entries from ``offset``): the deltas ``combine`` sees."""
+    def observe(self, key: str, offset: int, base: torch.Tensor, deltas: list[torch.Tensor],
+                exclude: torch.Tensor | None = None, eligible: list[torch.Tensor | None] | None = None) -> None:
+        """One chunk of tensor ``key`` (flat entries from ``offset``): the deltas ``combine`` sees.
+
+        ``exclude``: entries the top-K fold already holds (their elected signs are corrected later)."""
         parts = [d if w == 1 else d * w for d, w in zip(deltas, self.weights)]
-        self.total += float(steps.elect_sign(parts).sum())  # an integer: exact in any order
-        keep = self.dependent(deltas)
-        moved = deltas[0] != 0
-        for d in deltas[1:]:
-            moved |= d != 0
-        keep &= moved | (base == 0)
-        index = torch.nonzero(keep).reshape(-1)
+        elected = steps.elect_sign(parts)
+        self.total += float(elected.sum())  # an integer: exact in any order
+        index = torch.nonzero(self.dependent(deltas, elected)).reshape(-1)  # few entries: filtered below
         if index.numel():
-            held = self.held.setdefault(key, Held())
-            held.positions.append(index + offset)
-            held.base.append(base[index].clone())
-            held.deltas.append([d[index].clone() for d in deltas])
-
-    def entries(self) -> Iterator[tuple[str, torch.Tensor, torch.Tensor, list[torch.Tensor]]]:
-        """(tensor, positions, base values, deltas) of every tensor with held entries, by name."""
-        for key in sorted(self.held):
-            yield (key, *self.held[key].joined())
+            moved = deltas[0][index] != 0
+            for d in deltas[1:]:
+                moved |= d[index] != 0
+            keep = moved | (base[index] == 0)
+            if exclude is not None:
+                keep &= ~exclude[index]
+            index = index[keep]
+        self.held.add(key, index, offset, base, deltas, eligible, False)
 
     @property
     def count(self) -> int:
-        return sum(int(p.numel()) for h in self.held.values() for p in h.positions)
+        return self.held.count

@@ -42,7 +42,7 @@ Combine = Callable[[torch.Tensor | None, Sequence[torch.Tensor], tuple[float, ..
 Prepare = Callable[[torch.Tensor, "TaskTensor", Any], torch.Tensor]
 Stats = Callable[[Any, int], "Request"]
 Check = Callable[[Any, tuple[float, ...]], "str | None"]
-SignDependent = Callable[[Sequence[torch.Tensor], tuple[float, ...], Any], torch.Tensor]
+SignDependent = Callable[[Sequence[torch.Tensor], tuple[float, ...], Any, torch.Tensor], torch.Tensor]
 NEEDS = ("masks", "material_masks")  # what a check may say the parameters need
 
 
@@ -64,9 +64,10 @@ class MethodSpec:
     elementwise: bool = False  # True: combine treats coordinates independently (the engine may slice)
     cpu_only: bool = False  # True: combine needs CPU tensors (with --device cuda the engine moves its
     #   inputs to the CPU and its result back); False: it computes on whatever device its inputs are on
-    sign_dependent: SignDependent | None = None  # (trimmed deltas, weights, params) -> bool mask of the
+    sign_dependent: SignDependent | None = None  # (trimmed deltas, weights, params, elected) -> bool mask of the
     #   entries whose combine reads stats.majority_sign (an elementwise method asking for the majority
-    #   sign): with it the engine collects the sign during the merge pass instead of a pass of its own
+    #   sign): with it the engine collects the sign during the merge pass instead of a pass of its own;
+    #   elected = sign(sum_t w_t delta_t) of the chunk (0 where the sum is 0), which the fold computes anyway
 
     def request(self, params: Any, num_tasks: int) -> Request:
         return self.stats(params, num_tasks) if self.stats is not None else NO_REQUEST

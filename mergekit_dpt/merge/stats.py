@@ -84,6 +84,7 @@ class Statistics:
     selections: dict[str, list[Selection]]
     sums: dict[str, float]
     tensor_selections: dict[str, list[Selection]] = field(default_factory=dict)
+    folded: Any = None  # a topfold.TopKFold: ``selections`` are provisional until the merge pass resolves them
 
     def summary(self) -> dict[str, Any]:
         """Thresholds and counts per selection, for the output metadata."""

@@ -10,9 +10,14 @@ then ``masked_sum``; task arithmetic and its relatives are ``task_sum``.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
 
 import torch
+
+from mergekit_dpt.merge.rowsteps import ascending_order as ascending_order
+from mergekit_dpt.merge.rowsteps import della_probabilities as della_probabilities
+from mergekit_dpt.merge.rowsteps import ordered_map as ordered_map
+from mergekit_dpt.merge.rowsteps import rank_window as rank_window
+from mergekit_dpt.merge.rowsteps import row_blocks as row_blocks
 
 MERGE_MODES = ("mean", "sum", "max")
 
@@ -82,15 +87,20 @@ class UniformDraws:
         return out[:numel].uniform_(generator=self._generator)
 
 
-def random_drop_(delta: torch.Tensor, drop_rate: float, generator: torch.Generator) -> torch.Tensor:
+def random_drop_(delta: torch.Tensor, drop_rate: float, generator: torch.Generator,
+                 also: torch.Tensor | None = None) -> torch.Tensor:
     """``delta`` (contiguous) where ``torch.rand(numel, generator=generator) >= drop_rate``, +0.0
-    elsewhere, in place and in pieces (no temporaries of the tensor's size)."""
+    elsewhere, in place and in pieces (no temporaries of the tensor's size). ``also``: a flat tensor
+    of as many entries (any float dtype) that gets the same entries zeroed."""
     flat = delta.view(-1)
     draws = UniformDraws(generator)
     buffer = torch.empty(min(flat.numel(), DRAW_CHUNK), dtype=torch.float32)
     for start in range(0, flat.numel(), DRAW_CHUNK):
         part = flat[start : start + DRAW_CHUNK]
-        keep_only_(part, draws.take(part.numel(), buffer) >= drop_rate)
+        keep = draws.take(part.numel(), buffer) >= drop_rate
+        keep_only_(part, keep)
+        if also is not None:
+            keep_only_(also[start : start + DRAW_CHUNK], keep)
     return delta
 
 
@@ -102,10 +112,14 @@ def random_keep(numel: int, drop_rate: float, generator: torch.Generator) -> tor
 def abs_sum64(values: torch.Tensor, wide: torch.Tensor | None = None) -> float:
     """``float(values.abs().sum(dtype=torch.float64))``: the same float64 sum, with fewer temporaries.
 
-    ``wide``: a float64 buffer of ``values``' shape to reuse (the sum reads the whole tensor at once).
+    ``wide``: a flat float64 buffer of ``values``' size to reuse; it is left holding the float64
+    magnitudes (the sum itself reads the whole tensor at once: its bits depend on that order).
     """
-    wide = torch.empty(values.shape, dtype=torch.float64, device=values.device) if wide is None else wide
-    return float(wide.copy_(values).abs_().sum())
+    flat = values.reshape(-1)
+    wide = torch.empty(flat.numel(), dtype=torch.float64, device=values.device) if wide is None else wide
+    for start in range(0, flat.numel(), DRAW_CHUNK):  # piece by piece: the copy and the abs in cache
+        wide[start : start + DRAW_CHUNK].copy_(flat[start : start + DRAW_CHUNK]).abs_()
+    return float(wide.sum())
 
 
 def drop_and_rescale(delta: torch.Tensor, keep: torch.Tensor, drop_rate: float, rescale: bool = True,
@@ -236,127 +250,6 @@ def binarize(kept: torch.Tensor) -> tuple[torch.Tensor, float]:
         return sign, 0.0
     norm = float(torch.linalg.vector_norm(kept.double()))
     return sign, norm / nnz**0.5
-
-
-def rank_window(values: torch.Tensor, drop_top: int, keep: int) -> torch.Tensor:
-    """Per row (last dimension): keep the entries ranked drop_top+1 .. drop_top+keep by |x|.
-
-    Ranks are by descending magnitude, ties in position order (a stable sort), as Model
-    Breadcrumbs' two top-k masks (remove the largest, then keep the largest of the rest). Computed
-    without sorting: the top-m set of a row under that order is every entry above the m-th largest
-    magnitude plus the first (by position) of those equal to it, as many as m allows.
-    """
-    magnitude = values.abs()
-    n = magnitude.shape[-1]
-    if keep <= 0 or drop_top >= n:
-        return torch.zeros(magnitude.shape, dtype=torch.bool, device=magnitude.device)
-    keys = row_keys(magnitude, descending=True)
-    if keys is None or _has_nan_key(keys, n):  # not float32 on the CPU, or a NaN: the top-k / sort route
-        if not bool(torch.isfinite(magnitude).all()):  # NaN has no place in a threshold: the stable sort
-            return _sorted_rank_window(magnitude, drop_top, keep)
-        return top_count(magnitude, drop_top + keep) & ~top_count(magnitude, drop_top)
-    high_at, low_at = n - drop_top - 1, max(n - drop_top - keep, 0)  # ascending positions of ranks
-    ordered = keys.copy()  # two partitions (SIMD in NumPy) put the two order statistics in place
-    ordered.partition(high_at, axis=-1)
-    if low_at < high_at:
-        ordered[:, :high_at].partition(low_at, axis=-1)  # the high_at smallest keys hold the other one
-    low = ordered[:, low_at, None]  # the key ranked drop_top + keep (descending)
-    high = ordered[:, high_at, None]  # the key ranked drop_top + 1
-    return torch.from_numpy((keys >= low) & (keys <= high))
-
-
-def _has_nan_key(keys: Any, n: int) -> bool:
-    """Whether :func:`row_keys` of rows of ``n`` hold a NaN (a magnitude above +inf)."""
-    return int(keys.max()) >> max(1, (n - 1).bit_length()) > 0x7F800000
-
-
-def row_keys(magnitude: torch.Tensor, descending: bool = False) -> Any:
-    """Per row of a 2-D float32 CPU tensor of magnitudes, int64 keys that order (|x|, position).
-
-    key = bits(|x|) * 2^b + position (``descending``: n - 1 - position), with b bits for a position:
-    distinct keys whose ascending order is the ascending order of magnitudes with ties by position
-    (``descending``: a stable descending sort read backwards). A NumPy array; None if not
-    applicable (another dtype or device, or rows too long for 63 bits).
-    """
-    import numpy as np
-
-    if magnitude.dtype != torch.float32 or magnitude.device.type != "cpu" or magnitude.dim() != 2:
-        return None
-    n = magnitude.shape[-1]
-    shift = max(1, (n - 1).bit_length())
-    if shift > 32:
-        return None
-    positions = np.arange(n - 1, -1, -1) if descending else np.arange(n)
-    keys = np.left_shift(magnitude.contiguous().view(torch.int32).numpy(), shift, dtype=np.int64)
-    return np.bitwise_or(keys, positions, out=keys)
-
-
-def sorted_row_keys(keys: Any) -> Any:
-    """:func:`row_keys` sorted along each row (a copy), or None if a row holds a NaN."""
-    ordered = keys.copy()
-    ordered.sort(axis=-1)  # distinct keys: any sort gives the stable order (NumPy's is SIMD)
-    return None if _has_nan_key(ordered[:, -1], keys.shape[-1]) else ordered
-
-
-def top_count(magnitude: torch.Tensor, m: int) -> torch.Tensor:
-    """Per row: the m largest entries of ``magnitude`` (finite), ties broken by position (first kept)."""
-    n = magnitude.shape[-1]
-    if m <= 0 or n == 0:
-        return torch.zeros(magnitude.shape, dtype=torch.bool, device=magnitude.device)
-    if m >= n:
-        return torch.ones(magnitude.shape, dtype=torch.bool, device=magnitude.device)
-    if m <= n // 2:  # the m-th largest: the smallest of the m largest, or the largest of the n - m + 1 smallest
-        cut = magnitude.topk(m, dim=-1, sorted=False).values.amin(-1, keepdim=True)
-    else:
-        cut = magnitude.topk(n - m + 1, dim=-1, largest=False, sorted=False).values.amax(-1, keepdim=True)
-    above = magnitude > cut
-    at = magnitude == cut
-    quota = m - above.sum(-1, keepdim=True)
-    return above | (at & (at.cumsum(-1) <= quota))
-
-
-def _sorted_rank_window(magnitude: torch.Tensor, drop_top: int, keep: int) -> torch.Tensor:
-    """:func:`rank_window` by a stable descending sort (the definition; also for non-finite rows)."""
-    order = torch.argsort(magnitude, dim=-1, descending=True, stable=True)
-    rank = torch.empty_like(order)
-    positions = torch.arange(magnitude.shape[-1], device=magnitude.device).expand_as(order)
-    rank.scatter_(-1, order, positions)
-    return (rank >= drop_top) & (rank < drop_top + keep)
-
-
-ROW_BLOCK = 1 << 18  # entries per block of rows: bounds the sort temporaries of per-row steps
-
-
-def row_blocks(rows: torch.Tensor) -> list[torch.Tensor]:
-    """``rows`` (2-D) in blocks of about ROW_BLOCK entries (views; per-row steps give the same result)."""
-    per_block = max(1, ROW_BLOCK // max(rows.shape[-1], 1))
-    return [rows[i : i + per_block] for i in range(0, rows.shape[0], per_block)]
-
-
-def della_probabilities(values: torch.Tensor, density: float, epsilon: float) -> torch.Tensor:
-    """DELLA MagPrune keep-probabilities per row (last dimension).
-
-    Ranks r = 1..n by ascending |x| (ties in position order), rho = (r - 1) / (n - 1), and
-    p = density - epsilon + 2 * epsilon * rho; a row of one entry gets p = density.
-    """
-    n = values.shape[-1]
-    if n == 1:
-        return torch.full(values.shape, density, dtype=values.dtype, device=values.device)
-    magnitude = values.abs()
-    keys = row_keys(magnitude.view(-1, n))
-    ordered = None if keys is None else sorted_row_keys(keys)
-    if ordered is None:
-        order = torch.argsort(magnitude, dim=-1, stable=True)
-    else:  # the position of each row's i-th smallest (|x|, position)
-        order = torch.from_numpy(ordered & ((1 << max(1, (n - 1).bit_length())) - 1)).view(values.shape)
-    table = _della_table(torch.arange(n, device=values.device), n, density, epsilon, values.dtype)
-    probs = torch.empty(values.shape, dtype=values.dtype, device=values.device)
-    return probs.scatter_(-1, order, table.expand_as(probs))  # rank r gets p(r)
-
-
-def _della_table(rank: torch.Tensor, n: int, density: float, epsilon: float, dtype: torch.dtype) -> torch.Tensor:
-    rho = rank.to(dtype) / (n - 1)
-    return (density - epsilon) + 2 * epsilon * rho
 
 
 def tall_masks(

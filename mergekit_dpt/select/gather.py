@@ -25,53 +25,39 @@ size fixed beforehand (``min(numel, limit)``), places the exact cut on the devic
 ``topk``, ties by a cumulative count in position order, the chosen positions by one more
 ``nonzero_static`` of size k) and brings back the candidates' total, the threshold, the next hint and
 the per-tensor counts in one sync: one per request, whatever the number of tensors
-(``tests/dpt/test_syncs.py`` counts them). Only a hint that gathers too few or too many (then a
-retry, the pruned gather or the radix fallback) syncs more.
+(``tests/dpt/test_syncs.py`` counts them). :meth:`TopKAllocator.select_all` does the same for a batch
+of requests that depend on each other (a DPT step's tasks, in turn) in one sync for the whole batch
+(:mod:`mergekit_dpt.select.batch`). Only a hint that gathers too few or too many (then a retry, the
+pruned gather or the radix fallback) syncs more.
 """
 
 from __future__ import annotations
 
 import itertools
-import math
-import struct
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Protocol
 
 import torch
 
+from mergekit_dpt.select.batch import answer_on_device, cut, settle
 from mergekit_dpt.select.keys import key_dtype, key_to_float, magnitude_keys
+from mergekit_dpt.select.request import (
+    GATHER_FACTOR,
+    GATHER_MIN,
+    HINT_BACKOFF,
+    HINT_RANK,
+    RADIX_BACKOFF,
+    RETRY_FACTOR,
+    Allocation,
+    EligiblePool,
+    Request,
+)
+from mergekit_dpt.select.request import key_of as _key_of
 from mergekit_dpt.select.selection import select_topk
 from mergekit_dpt.select.source import MappingSource
 
-GATHER_FACTOR = 16  # a gather holding more than this many times k candidates ...
-GATHER_MIN = 1 << 16  # ... (or this many, whichever is larger) is pruned to its top k
-HINT_RANK = 8  # the next hint is the magnitude of the (8k)-th largest gathered candidate
-HINT_BACKOFF = 0.8  # or, when fewer were gathered, the hint used times this
-RADIX_BACKOFF = 0.8  # after a radix selection, the next hint is its threshold times this
-RETRY_FACTOR = 1.0 / 16  # a gather with too few candidates is retried once with the hint times this
-
-
-class EligiblePool(Protocol):
-    """Which coordinates a request may choose."""
-
-    def full(self, name: str) -> torch.Tensor:
-        """The bool mask of eligible coordinates of tensor ``name`` (its shape)."""
-        ...
-
-    def at(self, name: str, index: torch.Tensor) -> torch.Tensor:
-        """Eligibility at the flat indices ``index`` of tensor ``name``."""
-        ...
-
-
-@dataclass(frozen=True)
-class Allocation:
-    """The chosen coordinates: sorted flat int64 indices per tensor (tensors with none left out)."""
-
-    index: Mapping[str, torch.Tensor]
-    count: int
-    threshold: float  # the k-th largest magnitude (0.0 when nothing was asked for)
-    gathered: bool  # True: answered from the hinted gather; False: radix selection
+__all__ = ["GATHER_FACTOR", "GATHER_MIN", "HINT_BACKOFF", "HINT_RANK", "RADIX_BACKOFF", "RETRY_FACTOR",
+           "Allocation", "EligiblePool", "Request", "TopKAllocator"]
 
 
 @dataclass
@@ -116,6 +102,9 @@ class TopKAllocator:
         self.few_syncs = few_syncs  # None: the one-sync gather for gradients off the CPU
         self._scratch: dict[torch.dtype, torch.Tensor] = {}
         self._layouts: dict[tuple[tuple[int, ...], torch.device], torch.Tensor] = {}
+        self._claims: torch.Tensor | None = None
+        self.offsets = dict(zip(self.names, itertools.accumulate((self.shapes[n].numel() for n in self.names),
+                                                                 initial=0)))
 
     def select(
         self, grads: Mapping[str, torch.Tensor | None], count: int, pool: EligiblePool, stream: str
@@ -154,64 +143,47 @@ class TopKAllocator:
     def _few_syncs(self, grads: Mapping[str, torch.Tensor | None], hint_key: int, count: int, pool: EligiblePool,
                    limit: int) -> tuple[Allocation, float] | int:
         """The hinted gather in one host sync, whatever the number of tensors (for devices, where a
-        sync stalls the stream). Every shape is known beforehand: each tensor's candidates are read
-        with ``nonzero_static`` at ``min(numel, limit)`` (a gather that fits the limit fits there), the
-        padding gets key -1, the exact cut is placed on the device (``topk`` for the k-th value, ties
-        by a cumulative count in position order), the chosen positions come out of one
-        ``nonzero_static`` of size ``count`` and their per-tensor counts from ``searchsorted``; one
-        ``tolist`` then brings back the candidates' total, the threshold, the next hint and those
-        counts. Returns the answer and the next hint, or the number of candidates when it is not in
-        ``[count, limit]`` (the caller falls back; what was computed on the device is dropped)."""
-        names, found, index, keys = [], [], [], []
-        for name in self.names:
-            grad = grads.get(name)
-            if grad is None:
-                continue
-            flat_keys, above = self._candidates(name, grad, hint_key, pool)
-            size = min(flat_keys.numel(), limit)
-            where = torch.nonzero_static(above, size=size, fill_value=-1).reshape(-1)
-            names.append(name)
-            found.append(torch.count_nonzero(above))
-            index.append(where)
-            keys.append(torch.where(where >= 0, flat_keys[where.clamp(min=0)], -1))  # padding: below any key
-        if not names:
+        sync stalls the stream): :func:`mergekit_dpt.select.batch.cut` places the answer on the device
+        (every shape known beforehand), one ``tolist`` brings back the candidates' total, the threshold,
+        the next hint and the per-tensor counts. Returns the answer and the next hint, or the number of
+        candidates when it is not in ``[count, limit]`` (the caller falls back)."""
+        placed = cut(self, Request(grads, count, pool, "", ""), hint_key, limit)
+        if placed is None:
             return 0
-        pool_keys = torch.cat(keys)  # candidates in position order, each tensor's padding after them
-        total = torch.stack(found).sum()
-        wanted = min(max(HINT_RANK * count, count), pool_keys.numel())
-        top = torch.topk(pool_keys, wanted).values  # descending
-        threshold = top[min(count, wanted) - 1]
-        above, ties = pool_keys > threshold, pool_keys == threshold
-        keep = above | (ties & (torch.cumsum(ties, 0) <= count - above.sum()))  # exactly count, ties by position
-        positions = torch.nonzero_static(keep, size=count, fill_value=pool_keys.numel()).reshape(-1)
-        bounds = self._bounds([k.numel() for k in keys], positions.device)
-        kept = torch.diff(torch.searchsorted(positions, bounds))
-        hint = top[-1]
-        host = torch.cat([total.view(1).long(), threshold.view(1).long(), hint.view(1).long(), kept]).tolist()  # sync
-        if not count <= host[0] <= limit:
-            return int(host[0])
-        chosen: dict[str, torch.Tensor] = {}
-        flat_index = torch.cat(index)[positions.clamp(max=pool_keys.numel() - 1)]
-        start = 0
-        for name, n_kept in zip(names, host[3:]):
-            if n_kept:
-                chosen[name] = flat_index[start : start + n_kept]
-            start += n_kept
-        if host[0] >= HINT_RANK * count:
-            next_hint = _to_float(int(host[2]), self.kdtype)
-        else:
-            next_hint = _to_float(hint_key, self.kdtype) * HINT_BACKOFF
-        return Allocation(chosen, count, _to_float(int(host[1]), self.kdtype), True), next_hint
+        return settle(placed, placed.stats.tolist(), self.kdtype)  # the sync
 
-    def _bounds(self, sizes: list[int], device: torch.device) -> torch.Tensor:
+    def select_all(self, requests: Sequence[Request], apply: Callable[[Request, Allocation], None]) -> None:
+        """Answer ``requests`` in order as :class:`Request` says (each seeing what the earlier ones
+        took) and hand each answer to ``apply`` in that order; ``apply`` must record it in the pools
+        (add it to the masks) before the next request is asked one by one. On the device path every
+        request is placed on the device first and one host sync answers them all
+        (:mod:`mergekit_dpt.select.batch`); from a request its hint does not settle, and on the CPU
+        path, they are asked one by one with :meth:`select`. The answers are those of :meth:`select`."""
+        answered: list[tuple[Allocation, float | None]] = []
+        if any(r.count > 0 and self._device_path(r.grads) for r in requests):
+            answered = answer_on_device(self, requests)
+        for req, (alloc, hint) in zip(requests, answered):
+            if hint is not None:
+                self.hints[req.stream] = hint
+            apply(req, alloc)
+        for req in requests[len(answered):]:
+            apply(req, self.select(req.grads, req.count, req.pool, req.stream))
+
+    def bounds(self, sizes: list[int], device: torch.device) -> torch.Tensor:
         """``[0, cumulative sizes]`` on ``device``, made once per layout (no host-to-device copy per step)."""
         key = (tuple(sizes), device)
         if key not in self._layouts:
             self._layouts[key] = torch.tensor([0, *itertools.accumulate(sizes)], device=device)
         return self._layouts[key]
 
-    def _candidates(self, name: str, grad: torch.Tensor, hint_key: int,
-                    pool: EligiblePool) -> tuple[torch.Tensor, torch.Tensor]:
+    def claims_buffer(self, n: int, device: torch.device) -> torch.Tensor:
+        """The batched path's scratch of ``n`` owner ids (:class:`mergekit_dpt.select.batch.Claims`), reused."""
+        if self._claims is None or self._claims.numel() != n or self._claims.device != device:
+            self._claims = torch.empty(n, dtype=torch.uint8, device=device)
+        return self._claims
+
+    def candidates(self, name: str, grad: torch.Tensor, hint_key: int,
+                   pool: EligiblePool) -> tuple[torch.Tensor, torch.Tensor]:
         """(flat keys, eligible keys >= the hint) of one tensor, in the reused buffers."""
         keys = self._keys(grad.detach())
         above = torch.ge(keys, hint_key, out=self._buffer(torch.bool, keys.numel(), keys.device))
@@ -270,24 +242,6 @@ class TopKAllocator:
             if chosen.numel():
                 index[name] = chosen.to(device)
         return Allocation(index, sel.kept, float(sel.threshold or 0.0), False)
-
-
-def _key_of(value: float, kdtype: torch.dtype) -> int:
-    """The integer key of a non-negative magnitude (inverse of ``key_to_float``; on the host, no tensor)."""
-    if kdtype == torch.int64:
-        return int(struct.unpack("<q", struct.pack("<d", value))[0])
-    try:
-        packed = struct.pack("<f", value)  # rounds to the nearest float32, as torch does
-    except OverflowError:
-        packed = struct.pack("<f", math.inf)
-    return int(struct.unpack("<i", packed)[0])
-
-
-def _to_float(key: int, kdtype: torch.dtype) -> float:
-    """``key_to_float`` on the host, no tensor."""
-    if kdtype == torch.int64:
-        return float(struct.unpack("<d", struct.pack("<q", key))[0])
-    return float(struct.unpack("<f", struct.pack("<i", key))[0])
 
 
 def _from_gathered(gathered: _Gathered, count: int, kdtype: torch.dtype) -> tuple[Allocation, float]:

@@ -24,16 +24,23 @@ collectives and one elementwise pass instead of two histogram passes. Every key 
 and every key equal to it is at or above the hint, so the answer is the same exact one; when the hint
 was too high or too low (fewer than ``count`` or more than ``limit`` gathered) the call says so and the
 caller retries or uses the histogram passes (``ShardedTopK.gathered`` is False then, ``index`` empty).
+
+:func:`sharded_batch` answers several such requests that each choose among the coordinates the earlier
+ones left (DPT's tasks of one step) with the same two all-gathers for all of them: the candidates go
+with their local indices, and every process drops the earlier requests' chosen ones before it settles
+the next request, exactly as if they had been asked in turn.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 
-from mergekit_dpt.select.gather import (
+from mergekit_dpt.select.keys import exclude_ineligible, key_dtype, key_to_float, magnitude_keys
+from mergekit_dpt.select.radix import RankQuery, find_ranks, scope_sizes
+from mergekit_dpt.select.request import (
     GATHER_FACTOR,
     GATHER_MIN,
     HINT_BACKOFF,
@@ -41,8 +48,6 @@ from mergekit_dpt.select.gather import (
     RADIX_BACKOFF,
     RETRY_FACTOR,
 )
-from mergekit_dpt.select.keys import exclude_ineligible, key_dtype, key_to_float, magnitude_keys
-from mergekit_dpt.select.radix import RankQuery, find_ranks, scope_sizes
 from mergekit_dpt.select.rules import TieRule, requested_rank
 from mergekit_dpt.select.source import Eligibility, MappingSource, eligible_of
 
@@ -136,8 +141,9 @@ def _chosen(values: torch.Tensor, kdtype: torch.dtype, key: int, ties: int,
 
 
 
-def _hinted(local: Mapping[str, torch.Tensor], names: Sequence[str], count: int, comm: Collective,
-            eligible: Eligibility, hint: float, limit: int) -> ShardedTopK:
+def local_candidates(local: Mapping[str, torch.Tensor], names: Sequence[str], eligible: Eligibility,
+                     hint: float) -> tuple[torch.dtype, list[torch.Tensor], list[torch.Tensor]]:
+    """(key dtype, per tensor: the local flat indices of the eligible keys >= ``hint``, those keys)."""
     kdtype = key_dtype(local[n].dtype for n in names)
     hint_key = int(torch.tensor([hint], dtype=torch.float64 if kdtype == torch.int64 else torch.float32)
                    .view(kdtype)[0])
@@ -151,6 +157,12 @@ def _hinted(local: Mapping[str, torch.Tensor], names: Sequence[str], count: int,
         where = torch.nonzero(above).reshape(-1)
         index.append(where)
         keys.append(flat[where])
+    return kdtype, index, keys
+
+
+def _hinted(local: Mapping[str, torch.Tensor], names: Sequence[str], count: int, comm: Collective,
+            eligible: Eligibility, hint: float, limit: int) -> ShardedTopK:
+    kdtype, index, keys = local_candidates(local, names, eligible, hint)
     sizes = comm.all_gather(torch.tensor([k.numel() for k in keys], dtype=torch.int64).cpu())  # (world, tensors)
     total = int(sizes.sum())
     if not count <= total <= limit:
@@ -194,3 +206,111 @@ def _quota(names: Sequence[str], every: torch.Tensor, ties: int, rank: int) -> d
         if ties <= 0:
             break
     return quota
+
+
+@dataclass(frozen=True)
+class FreshRequest:
+    """One request of :func:`sharded_batch`: the top ``count`` of ``eligible`` (as it is before the
+    batch) by the magnitude of ``local``, gathered at or above ``hint`` (at most ``limit`` candidates)."""
+
+    local: Mapping[str, torch.Tensor]
+    count: int
+    eligible: Eligibility
+    hint: float
+    limit: int
+
+
+_SPAN = 1 << 40  # a candidate's id: (tensor * world + process) * _SPAN + local flat index
+
+
+def sharded_batch(requests: Sequence[FreshRequest], names: Sequence[str], comm: Collective) -> list[ShardedTopK]:
+    """The answers of the longest prefix of ``requests`` that their hinted gathers settle, as if each
+    were asked in turn after the earlier ones' coordinates left its pool (DPT's new coordinates of
+    every task of a step), in two all-gathers for the whole batch: the per-request, per-tensor counts,
+    then every request's candidate keys with their local indices. Every process then derives, request
+    after request, the same answers :func:`sharded_topk` would give in turn (the earlier requests'
+    chosen candidates dropped, same threshold, tie cut by global position and next hint). A request
+    with no hint, too few or too many candidates ends the prefix: it and the later ones go in turn."""
+    gathered = []
+    for req in requests:
+        if not req.hint > 0.0 or req.count <= 0:
+            break
+        kdtype, index, keys = local_candidates(req.local, names, req.eligible, req.hint)
+        gathered.append((index, keys))
+    if not gathered:
+        return []
+    sizes = comm.all_gather(torch.tensor([[k.numel() for k in keys] for _, keys in gathered], dtype=torch.int64))
+    supersets = sizes.sum(dim=(0, 2)).tolist()  # (world, requests, tensors) -> per request
+    asked = next((j for j, n in enumerate(supersets) if not requests[j].count <= n <= requests[j].limit),
+                 len(gathered))
+    if asked == 0:
+        return []
+    mine = torch.full((2, int(sizes[:, :asked].sum(dim=(1, 2)).max())), -1, dtype=torch.int64)
+    flat = [(k, i) for index, keys in gathered[:asked] for k, i in zip(keys, index)]
+    n_mine = sum(k.numel() for k, _ in flat)
+    if n_mine:
+        mine[0, :n_mine] = torch.cat([k for k, _ in flat]).cpu().long()
+        mine[1, :n_mine] = torch.cat([i for _, i in flat]).cpu()
+    every = comm.all_gather(mine)  # (world, 2, widest): keys and local indices, request by request, tensor by tensor
+    segments = [every[r, :, : int(sizes[r, :asked].sum())].split(sizes[r, :asked].reshape(-1).tolist(), dim=1)
+                for r in range(every.shape[0])]
+    out: list[ShardedTopK] = []
+    taken = torch.empty(0, dtype=torch.int64)
+    for j in range(asked):
+        found = _settle_fresh(requests[j], j, names, segments, taken, comm.rank, kdtype)
+        if found is None:
+            break
+        answer, chosen = found
+        out.append(answer)
+        taken = torch.cat([taken, chosen])
+    return _to_device(out, gathered[0][0][0].device if names else torch.device("cpu"))
+
+
+def _to_device(answers: list[ShardedTopK], device: torch.device) -> list[ShardedTopK]:
+    """The answers with their local indices on ``device`` (where the shards are), in one copy."""
+    parts = [i for a in answers for i in a.index.values()]
+    if device.type == "cpu" or not parts:
+        return answers
+    moved = iter(torch.cat(parts).to(device).split([i.numel() for i in parts]))
+    return [replace(a, index={n: next(moved) for n in a.index}) for a in answers]
+
+
+def _settle_fresh(req: FreshRequest, j: int, names: Sequence[str], segments: Sequence[Sequence[torch.Tensor]],
+                  taken: torch.Tensor, rank: int, kdtype: torch.dtype) -> tuple[ShardedTopK, torch.Tensor] | None:
+    """Request ``j`` of :func:`sharded_batch` from every process's candidates less ``taken`` (ids):
+    the answer and the ids it chose, or None when the candidates left are not in [count, limit]."""
+    world, tensors = len(segments), len(names)
+    keys, ids, owner = [], [], []
+    for r in range(world):  # (process, tensor, local index) order, as _hinted gathers them
+        for t in range(tensors):
+            seg = segments[r][j * tensors + t]
+            keys.append(seg[0])
+            ids.append((t * world + r) * _SPAN + seg[1])
+            owner.append(torch.full((seg.shape[1],), r * tensors + t, dtype=torch.int64))
+    valid, cand, who = torch.cat(keys), torch.cat(ids), torch.cat(owner)
+    if taken.numel():
+        left = ~torch.isin(cand, taken)
+        valid, cand, who = valid[left], cand[left], who[left]
+    total, count = valid.numel(), req.count
+    if not count <= total <= req.limit:
+        return None
+    threshold = int(torch.kthvalue(valid, total - count + 1).values)
+    keep = valid > threshold
+    ties = count - int(keep.sum())
+    equal = torch.bincount(who[valid == threshold], minlength=world * tensors).reshape(world, tensors)
+    for r in range(world):
+        for name, take in _quota(names, equal, ties, r).items():
+            at = torch.nonzero((who == r * tensors + names.index(name)) & (valid == threshold)).reshape(-1)
+            keep[at[:take]] = True
+    chosen = {}
+    for t, name in enumerate(names):
+        mine = cand[keep & (who == rank * tensors + t)] % _SPAN
+        if mine.numel():
+            chosen[name] = mine
+    if total >= HINT_RANK * count:
+        next_hint = key_to_float(int(torch.kthvalue(valid, total - HINT_RANK * count + 1).values), kdtype)
+    else:
+        next_hint = req.hint * HINT_BACKOFF
+    answer = ShardedTopK(chosen, count, key_to_float(threshold, kdtype), gathered=True, candidates=total,
+                         next_hint=next_hint)
+    return answer, cand[keep]

@@ -13,6 +13,7 @@ from mergekit_dpt.analysis import analyze
 from mergekit_dpt.analysis import api as api_module
 from mergekit_dpt.analysis import chunks as chunks_module
 from mergekit_dpt.analysis import single as single_module
+from mergekit_dpt.errors import NonFiniteError
 from mergekit_dpt.io import save_file
 from mergekit_dpt.provenance import provenance
 from mergekit_dpt.select import keep_count
@@ -153,3 +154,23 @@ def test_cases_it_leaves_to_the_two_pass_path(tmp_path: Path, small: list[bool])
     for options in ({"count_zeros": True}, {"allow_nonfinite": True}, {"k": (100,)}):
         assert _json(None, paths, **options) == _json(None, paths, method="three_pass", **options)
     assert small == [False, False, False]
+
+
+@pytest.mark.parametrize("at", [1000, 0])  # inside no sampled run (runs of 16 every 64 entries) / the first
+def test_a_nan_anywhere_is_an_error(tmp_path: Path, small: list[bool], at: int) -> None:
+    """The sample reads the start of every tensor unchecked; the pass checks every value it counts."""
+    vectors = _vectors(6, False)
+    vectors[1]["layers.1.a"][at] = float("nan")
+    vectors[1]["layers.1.a"][at + 1] = -float("inf")
+    paths = _files(tmp_path, vectors)
+    with pytest.raises(NonFiniteError, match=r"'layers.1.a' .* holds 1 NaN and 1 Inf"):
+        analyze(None, paths, k=(10, 50))
+
+
+@pytest.mark.parametrize(("num_k", "one_read"), [(12, True), (70, False)])  # 16-bit cells / beyond 16-bit codes
+def test_many_k(tmp_path: Path, small: list[bool], num_k: int, one_read: bool) -> None:
+    paths = _files(tmp_path, _vectors(7, True))
+    percents = tuple(round(1 + i * 90 / num_k, 3) for i in range(num_k))
+    one = _json(None, paths, k=percents)
+    assert small == [one_read]
+    assert one == _json(None, paths, k=percents, method="three_pass")

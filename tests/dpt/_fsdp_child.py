@@ -106,10 +106,12 @@ def global_batches(task: str, rank: int | None) -> list[list[torch.Tensor]]:
 
 
 def trainer(sharding: Any = "none", allocation: Any = None, outside: str = "own") -> DPTTrainer:
+    """Forced overlap 0.1, except under ``allocation="auto"`` (0: there the tasks' new coordinates of a
+    step are one batch, :func:`mergekit_dpt.select.sharded_batch`)."""
     tasks = {"a": lm_loss("head_a"), "b": lm_loss("head_b")}
     return DPTTrainer(TinyLM(), tasks, scope=r"^(tok|blocks)\.", allocation=allocation or {"a": 0.3, "b": 0.3},
-                      forced_overlap=0.1, lr={"a": 0.01, "b": 0.02}, train_mode=False, progress=False,
-                      sharding=sharding, outside=outside)
+                      forced_overlap=0.0 if allocation == "auto" else 0.1, lr={"a": 0.01, "b": 0.02},
+                      train_mode=False, progress=False, sharding=sharding, outside=outside)
 
 
 def joint_masks() -> dict[str, torch.Tensor]:
@@ -161,13 +163,29 @@ def _outside_equal(t: DPTTrainer) -> dict[str, bool]:
 
 
 def run_fsdp(out: Path, options: FSDP, allocation: Any = None, outside: str = "own") -> None:
-    t = trainer(options, allocation, outside)
-    result = t.fit(loaders(torch.distributed.get_rank()), epochs=EPOCHS)
+    """The run into ``out``, with ``theta0_check.json`` and ``batches.json``: per batch of the step's
+    requests given to :func:`~mergekit_dpt.select.sharded_batch`, how many it got and answered."""
+    import mergekit_dpt.dpt.sharding as shd
+
+    batches, batch = [], shd.sharded_batch
+
+    def counted(requests: Any, names: Any, comm: Any) -> Any:
+        answers = batch(requests, names, comm)
+        batches.append((len(requests), len(answers)))
+        return answers
+
+    shd.sharded_batch = counted  # type: ignore[assignment]
+    try:
+        t = trainer(options, allocation, outside)
+        result = t.fit(loaders(torch.distributed.get_rank()), epochs=EPOCHS)
+    finally:
+        shd.sharded_batch = batch
     checks = [None] * torch.distributed.get_world_size()
     torch.distributed.all_gather_object(checks, _outside_equal(t))
     result.save(out)
     if torch.distributed.get_rank() == 0:
         (out / "theta0_check.json").write_text(json.dumps(checks))
+        (out / "batches.json").write_text(json.dumps(batches))
 
 
 def run_resumable(out: Path, state: Path, kill_at: int | None) -> None:

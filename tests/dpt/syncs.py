@@ -9,10 +9,13 @@ On cuda these block until the stream has caught up: reading a value (``item``, `
 from __future__ import annotations
 
 from collections import Counter
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import torch
 from torch.overrides import TorchFunctionMode
+
+from mergekit_dpt.dpt.topk import Allocation, Allocator, Pool, Request
 
 READS = {"item", "tolist", "__int__", "__float__", "__bool__", "__index__", "numpy", "cpu"}
 DATA_SIZED = {"nonzero", "masked_select", "unique", "bincount", "repeat_interleave"}
@@ -42,3 +45,34 @@ def _bool_index(args: Any) -> bool:
     index = args[1] if len(args) > 1 else None
     items = index if isinstance(index, tuple) else (index,)
     return any(isinstance(i, torch.Tensor) and i.dtype == torch.bool for i in items)
+
+
+class CountingAllocator:
+    """The trainer's allocator, counting in ``syncs`` the host syncs of every call made to it (a step's
+    selection), less the calls named in ``ignore`` (on the CPU device, ``to(cpu)`` is what a
+    host-to-device copy is on cuda: no wait)."""
+
+    def __init__(self, inner: Allocator, ignore: tuple[str, ...] = ()) -> None:
+        self.inner, self.ignore, self.syncs = inner, ignore, 0
+
+    @property
+    def hints(self) -> dict[str, float]:
+        return self.inner.hints
+
+    @hints.setter
+    def hints(self, value: dict[str, float]) -> None:
+        self.inner.hints = value
+
+    def select(self, grads: Mapping[str, torch.Tensor | None], count: int, pool: Pool, stream: str) -> Allocation:
+        with HostSyncs() as syncs:
+            out = self.inner.select(grads, count, pool, stream)
+        self._add(syncs)
+        return out
+
+    def select_all(self, requests: Sequence[Request], apply: Callable[[Request, Allocation], None]) -> None:
+        with HostSyncs() as syncs:
+            self.inner.select_all(requests, apply)
+        self._add(syncs)
+
+    def _add(self, syncs: HostSyncs) -> None:
+        self.syncs += syncs.count - sum(syncs.calls[name] for name in self.ignore)

@@ -46,7 +46,7 @@ def test_fsdp_two_processes_equal_one_process(runs: Path) -> None:
     reference = child.run_reference()
     assert sorted(p.name for p in out.iterdir()) == sorted([  # the files of a single-process run, by rank 0
         ".mergekit_dpt-files.json", "a.mask.safetensors", "a.safetensors", "b.mask.safetensors", "b.safetensors",
-        "base.safetensors", "log.jsonl", "run.json", "theta0_check.json",
+        "base.safetensors", "batches.json", "log.jsonl", "run.json", "theta0_check.json",
     ])
     with open_checkpoint(out / "base.safetensors") as ckpt:
         assert all(bits_equal(ckpt.get_tensor(n), v) for n, v in reference.base.items())
@@ -86,7 +86,11 @@ def test_fsdp_bf16_mixed_precision_keeps_fp32_masks_and_theta0(runs: Path) -> No
 
 
 def test_fsdp_auto_allocation_probe_equals_one_process(runs: Path) -> None:
+    """Also the batched selection: without forced overlap both tasks' new coordinates of a step are
+    one :func:`~mergekit_dpt.select.sharded_batch` (two all-gathers), answered in full once hinted."""
     reference = child.run_reference("auto")
+    batches = json.loads((runs / "auto" / "batches.json").read_text())
+    assert batches and all(asked == 2 for asked, _ in batches) and [2, 2] in batches, batches
     run = json.loads((runs / "auto" / "run.json").read_text())
     probe, want = run["allocation_probe"], reference.record["allocation_probe"]
     assert probe["shares"] == want["shares"] and probe["batches"] == want["batches"]

@@ -20,7 +20,7 @@ from mergekit_dpt.dpt import CAGrad, DPTResult, DPTTrainer, PCGrad, StepInfo, jo
 from mergekit_dpt.dpt.masks import MaskSet
 from mergekit_dpt.dpt.topk import TopKAllocator
 from mergekit_dpt.select import select_topk
-from tests.dpt.dpthelpers import TASKS2, TinyNet, bits_equal, dataset, loss_a, loss_b, make_batches
+from tests.dpt.dpthelpers import TASKS2, TASKS3, TinyNet, bits_equal, dataset, loss_a, loss_b, make_batches
 
 pytestmark = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
 
@@ -159,3 +159,26 @@ def test_allocator_on_cuda_syncs_once_per_request() -> None:
     for name, g in grads.items():
         want = torch.nonzero(expected.mask(name, g.cpu()).reshape(-1)).reshape(-1)
         assert torch.equal(alloc.index.get(name, torch.empty(0, dtype=torch.int64)).cpu(), want), name
+
+
+@pytest.mark.parametrize("tasks", [TASKS2, TASKS3], ids=["2tasks", "3tasks"])
+def test_a_dpt_step_on_cuda_syncs_once_in_the_selection(tasks: dict) -> None:
+    """On cuda the trainer takes the batched device path by itself: once every request stream has a
+    hint (the third step, with forced overlap), a growth step's selection, every task's forced
+    overlap and new coordinates, costs one host sync (tests/dpt/test_syncs.py counts the same on
+    the CPU device path, and the whole step's one more: the losses' tolist)."""
+    from tests.dpt.syncs import CountingAllocator
+
+    trainer = DPTTrainer(TinyNet(width=96), tasks, scope=r"^trunk\.", lr=1e-3, forced_overlap=0.3,
+                         allocation=dict.fromkeys(tasks, 0.1), device="cuda", progress=False)
+    counting = CountingAllocator(trainer.allocator)
+    trainer.allocator = counting
+    per_step: list[int] = []
+
+    def on_step(info: StepInfo) -> None:
+        per_step.append(counting.syncs)
+        counting.syncs = 0
+
+    result = trainer.fit(make_batches(1) * 4, epochs=4, on_step=on_step)
+    assert per_step[2:8] == [1] * 6 and per_step[8:] == [0] * 8, per_step
+    _check_outside_masks(result)

@@ -8,6 +8,7 @@ zeros of both signs, and (where the old code accepted them) infinities and NaNs.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 from fractions import Fraction
 
 import pytest
@@ -16,7 +17,7 @@ import torch
 from mergekit_dpt.merge import steps
 from mergekit_dpt.merge.context import TaskTensor
 from mergekit_dpt.merge.methods import breadcrumbs, dare, della, tswitch
-from mergekit_dpt.select import MappingSource, TieRule, scope_sizes, select_scoped
+from mergekit_dpt.select import MappingSource, Selection, TieRule, bracket_selection, scope_sizes, select_scoped
 
 
 def _same(a: torch.Tensor, b: torch.Tensor) -> bool:
@@ -212,3 +213,77 @@ def test_breadcrumbs_prepare_matches_the_old_sort(params: dict[str, object]) -> 
         expected = breadcrumbs._l1_rescale(expected, x)
     got = breadcrumbs.breadcrumbs_prepare(x.clone(), TaskTensor("w", 0, (90, 800), 0), p)
     assert _same(got, expected)
+
+
+@pytest.fixture(params=[1, 2], ids=["1thread", "2threads"])
+def threads(request: pytest.FixtureRequest) -> Iterator[int]:
+    """Run with 1 and 2 torch threads (``steps.ordered_map`` then works ahead on 2 threads)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(request.param)
+    yield request.param
+    torch.set_num_threads(before)
+
+
+@pytest.mark.parametrize("workers", [None, 1, 2, 3])
+def test_ordered_map_keeps_the_order(workers: int | None, threads: int) -> None:
+    items = list(range(23))
+    assert list(steps.ordered_map(lambda i: i * i, items, workers)) == [i * i for i in items]
+    assert list(steps.ordered_map(lambda i: i, [], workers)) == []
+
+
+def test_threaded_della_and_breadcrumbs_match_the_old_code(threads: int) -> None:
+    """Row blocks sorted / partitioned ahead on threads give the bytes of the sequential old code."""
+    x = _tensor("ties", (3000, 300), 10).reshape(-1)  # several row blocks of ROW_BLOCK entries
+    task = TaskTensor("layer.w", 1, (3000, 300), 3)
+    p = della.DellaParams()
+    assert _same(della.della_prepare(x.clone(), task, p), _old_della_prepare(x.clone(), task, p))
+    rows = x.view(-1, 300)
+    drop, keep = breadcrumbs.floor_percent(300, 0.6), breadcrumbs.floor_percent(300, 15.0)
+    expected = torch.where(_old_sorted_rank_window(rows, drop, keep), rows, torch.zeros(())).reshape(-1)
+    got = breadcrumbs.breadcrumbs_prepare(x.clone(), task, breadcrumbs.BreadcrumbsParams())
+    assert _same(got, expected)
+
+
+def _radix(rule: TieRule, x: torch.Tensor, k: int, names: list[str], slices: list[slice],
+           eligible: torch.Tensor | None) -> Selection:
+    source = MappingSource({name: x[sl] for name, sl in zip(names, slices)})
+    masks = None if eligible is None else {name: eligible[sl] for name, sl in zip(names, slices)}
+    return select_scoped(source, [(0, k)], rule, dict.fromkeys(names, 0), masks)[0]
+
+
+@pytest.mark.parametrize("kind", ["normal", "ties", "inf", "nan", "zeros", "ineligible"])
+def test_partition_selection_is_the_radix_selection(kind: str) -> None:
+    """``bracket_selection`` (one NumPy partition) gives exactly the radix selector's Selection, or
+    None (then the caller uses the radix selector): ties, both zeros, infinities, NaN, DPT masks."""
+    n = 70_001
+    x = _tensor("ties" if kind == "ties" else "normal", (n,), 11)
+    eligible = None
+    if kind == "inf":
+        x[::97], x[5::89] = math.inf, -math.inf
+    elif kind == "nan":
+        x[::1001] = math.nan
+    elif kind == "zeros":
+        x[torch.rand(n, generator=torch.Generator().manual_seed(12)) < 0.7] = -0.0
+    elif kind == "ineligible":
+        eligible = torch.rand(n, generator=torch.Generator().manual_seed(13)) < 0.5
+        x = x * eligible
+    slices = [slice(s, min(s + 20_000, n)) for s in range(0, n, 20_000)]
+    names = [f"0/{c}/w" for c in range(len(slices))]
+    n_eligible = n if eligible is None else int(eligible.sum())
+    answered = 0
+    for rule in TieRule:
+        for k in sorted({1, 7, n_eligible // 5, n_eligible // 2, n_eligible - 1, n_eligible}):
+            fast = bracket_selection(rule, x, k, n_eligible, slices, names)
+            if fast is not None:
+                answered += 1
+                assert fast == _radix(rule, x, k, names, slices, eligible), (rule, k)
+    assert answered > 0 if kind != "nan" else answered == 0  # NaN magnitudes go to the radix selector
+
+
+def test_partition_selection_in_a_scratch_buffer() -> None:
+    x = _tensor("ties", (50_000,), 14)
+    slices, names = [slice(0, 30_000), slice(30_000, 50_000)], ["0/0/w", "0/1/w"]
+    scratch = torch.full((60_000,), 7, dtype=torch.int32)
+    for k in (1, 999, 25_000):
+        fast = bracket_selection(TieRule.EXACT_COUNT, x, k, x.numel(), slices, names, scratch)
+        assert fast is not None and fast == _radix(TieRule.EXACT_COUNT, x, k, names, slices, None)

@@ -231,7 +231,7 @@ def test_never_overwrites_an_input_and_fails_before_reading(tmp_path: Path) -> N
 
 def test_a_failed_write_leaves_nothing(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     base, plan, pred = checkpoint_set(tmp_path)
-    from mergekit_dpt.io import writer
+    from mergekit_dpt.io import shardfile as writer  # the shard file does the writes
 
     calls = {"n": 0}
     real = writer.write_all

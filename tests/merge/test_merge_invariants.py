@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from mergekit_dpt.merge import merge, method_names, selection, steps
+from mergekit_dpt.merge import merge, method_names, rowsteps, selection
 from tests.merge.mergehelpers import perturb, random_model
 from tests.merge.mergehelpers import same as _equal
 
@@ -62,7 +62,7 @@ def test_the_engine_chunk_size_never_changes_a_result(method: str, monkeypatch: 
     params = {"seed": 5, "weights": [1.0, 0.7][:len(inputs)], **CHUNKED.get(method, {})}
     one_chunk = merge(method, model, inputs, **params).to_dict()
     monkeypatch.setattr(selection, "CHUNK", 96)
-    monkeypatch.setattr(steps, "ROW_BLOCK", 96)
+    monkeypatch.setattr(rowsteps, "ROW_BLOCK", 96)
     many_chunks = merge(method, model, inputs, **params).to_dict()
     assert _equal(one_chunk, many_chunks)  # bit for bit
 

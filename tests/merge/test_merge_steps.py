@@ -7,7 +7,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from mergekit_dpt.merge import steps
+from mergekit_dpt.merge import rowsteps, steps
 from mergekit_dpt.merge.selection import chunk_name, chunk_slices, selection_mask, shrink_to_selection
 from mergekit_dpt.select import MappingSource, TieRule, keep_count, select_scoped
 
@@ -136,7 +136,7 @@ def test_rank_window_equals_the_stable_sort(kind: str) -> None:
         n = shape[-1]
         windows = [(0, n // 7), (n // 100, n * 15 // 100), (0, n), (n, 0), (1, n - 1), (0, 0), (n // 2, n // 2 + 1)]
         for drop, keep in windows:
-            expected = steps._sorted_rank_window(x.abs(), drop, keep)
+            expected = rowsteps._sorted_rank_window(x.abs(), drop, keep)
             assert torch.equal(steps.rank_window(x, drop, keep), expected), (shape, drop, keep)
             assert int(expected.sum()) == x.shape[0] * max(0, min(keep, n - drop))
 

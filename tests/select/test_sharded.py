@@ -10,7 +10,7 @@ from typing import Any
 import pytest
 import torch
 
-from mergekit_dpt.select import Collective, ShardedTopK, TieRule, select_topk, sharded_topk
+from mergekit_dpt.select import Collective, FreshRequest, ShardedTopK, TieRule, select_topk, sharded_batch, sharded_topk
 
 
 class ThreadWorld:
@@ -157,3 +157,70 @@ def test_hinted_gather_exchanges_two_small_collectives() -> None:
     answers = threads.run(lambda r, comm: sharded_topk({n: _shard(t, r, 2)[0] for n, t in tensors.items()},
                                                        list(tensors), 5, comm, hint=1.0))
     assert all(a.gathered for a in answers) and threads.calls == [2, 2]
+
+
+def _in_turn(rank: int, world: int, comm: Collective, hints: tuple[float, ...], limit: int,
+             batched: bool) -> tuple[list[ShardedTopK], int]:
+    """Fresh requests over the same tensors, each from the pool the earlier ones left: first as one
+    :func:`sharded_batch` (when ``batched``), the rest one by one; (answers, how many the batch gave)."""
+    tensors, names = _tensors(), ["a", "b", "c"]
+    local = {n: _shard(t, rank, world)[0] for n, t in tensors.items()}
+    free = {n: _shard(m, rank, world)[0].clone() for n, m in _free(tensors).items()}
+    answers: list[ShardedTopK] = []
+    if batched:
+        answers = sharded_batch([FreshRequest(local, c, dict(free), h, limit) for c, h in zip(COUNTS, hints)],
+                                names, comm)
+    done = len(answers)
+    for ans in answers:
+        for name, flat in ans.index.items():
+            free[name][flat] = False
+    for count, hint in list(zip(COUNTS, hints))[done:]:
+        answers.append(sharded_topk(local, names, count, comm, free, hint=hint, limit=limit))
+        for name, flat in answers[-1].index.items():
+            free[name][flat] = False
+    return answers, done
+
+
+COUNTS = (9, 5, 7)
+
+
+def _free(tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    return {n: torch.rand(t.shape, generator=torch.Generator().manual_seed(3)) > 0.2 for n, t in tensors.items()}
+
+
+@pytest.mark.parametrize("world", [1, 2, 3, 5])
+@pytest.mark.parametrize(("hints", "limit", "batched"), [
+    ((0.6, 0.6, 0.05), 24, 3),
+    ((0.6, 0.05, 0.3), 20, 1),  # the second's pool before the batch holds 24 >= 0.05, over the limit
+    ((0.6, 1.0, 0.3), 24, 1),  # what the first took leaves the second 3 >= 1.0: too few
+    ((0.0, 0.6, 0.6), 24, 0),  # no hint yet
+])
+def test_a_batch_of_fresh_requests_answers_as_in_turn(world: int, hints: tuple, limit: int, batched: int) -> None:
+    """Three requests of one step want the same coordinates (the same values, ties across tensors and
+    shards): each must skip what the earlier ones took. The batch settles the requests up to the first
+    with no hint, too many candidates in its pool as it was before the batch or too few left after the
+    earlier ones; every answer (indices, threshold, next hint) is that of the requests made one by one,
+    and the exact one."""
+    got = ThreadWorld(world).run(lambda r, comm: _in_turn(r, world, comm, hints, limit, True))
+    want = ThreadWorld(world).run(lambda r, comm: _in_turn(r, world, comm, hints, limit, False))
+    tensors = _tensors()
+    free = _free(tensors)
+    assert {done for _, done in got} == {batched}
+    for j, count in enumerate(COUNTS):
+        expected = select_topk(tensors, count=count, rule=TieRule.EXACT_COUNT, eligible=free)
+        for name, t in tensors.items():
+            mask = expected.mask(name, t, free[name])
+            joined = [a[j].index[name] + _shard(t, r, world)[1] for r, (a, _) in enumerate(got) if name in a[j].index]
+            flat = torch.cat(joined) if joined else torch.empty(0, dtype=torch.int64)
+            assert torch.equal(flat, torch.nonzero(mask.reshape(-1)).reshape(-1)), (j, name)
+            free[name] = free[name] & ~mask
+        for (ans, _), (ref, _) in zip(got, want):
+            assert ans[j].index.keys() == ref[j].index.keys()
+            assert all(torch.equal(ans[j].index[n], ref[j].index[n]) for n in ref[j].index)
+            assert (ans[j].threshold, ans[j].next_hint) == (ref[j].threshold, ref[j].next_hint), j
+
+
+def test_a_batch_of_fresh_requests_exchanges_two_small_collectives() -> None:
+    threads = ThreadWorld(2)
+    answers = threads.run(lambda r, comm: _in_turn(r, 2, comm, (0.6, 0.6, 0.05), 24, True))
+    assert all(done == 3 for _, done in answers) and threads.calls == [2, 2]

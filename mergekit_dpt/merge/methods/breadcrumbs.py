@@ -80,8 +80,9 @@ def breadcrumbs_prepare(delta: torch.Tensor, task: TaskTensor, p: BreadcrumbsPar
     else:
         drop_top, keep = floor_percent(n, gamma), floor_percent(n, beta)
     original = delta.clone() if p.rescale == "l1" else None
-    for block in steps.row_blocks(shaped):
-        steps.keep_only_(block, steps.rank_window(block, drop_top, keep))
+    blocks = steps.row_blocks(shaped)  # the windows (NumPy partitions) run ahead on --threads threads
+    for block, window in zip(blocks, steps.ordered_map(lambda b: steps.rank_window(b, drop_top, keep), blocks)):
+        steps.keep_only_(block, window)
     return delta if original is None else delta.copy_(_l1_rescale(delta, original))
 
 

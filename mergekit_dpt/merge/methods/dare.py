@@ -43,14 +43,13 @@ def rescale_param() -> str:
 
 def dare_drop(delta: torch.Tensor, task: TaskTensor, drop_rate: float, rescale: str) -> torch.Tensor:
     """One task's delta of one tensor, dropped and rescaled in place (one draw per element)."""
-    wide = torch.empty(delta.shape, dtype=torch.float64) if rescale == "l1" else None
-    before = steps.abs_sum64(delta, wide) if wide is not None else 0.0
-    steps.random_drop_(delta, drop_rate, task.generator("dare"))  # = drop_and_rescale(random_keep(...))
+    wide = torch.empty(delta.numel(), dtype=torch.float64) if rescale == "l1" else None
+    before = steps.abs_sum64(delta, wide) if wide is not None else 0.0  # wide now holds |delta| in float64
+    steps.random_drop_(delta, drop_rate, task.generator("dare"), wide)  # = drop_and_rescale(random_keep(...))
     if rescale == "inverse" and drop_rate < 1:
         delta.div_(1.0 - drop_rate)
-    if wide is not None:
-        after = steps.abs_sum64(delta, wide)
-        delta.mul_(steps.l1_rescale_factor(before, after))
+    if wide is not None:  # the dropped entries are zeroed in wide too: wide = |dropped delta| in float64
+        delta.mul_(steps.l1_rescale_factor(before, float(wide.sum())))
     return delta
 
 

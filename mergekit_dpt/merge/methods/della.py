@@ -63,9 +63,10 @@ def della_prepare(delta: torch.Tensor, task: TaskTensor, p: DellaParams) -> torc
     draws = steps.UniformDraws(task.generator("della"), delta.dtype)  # = torch.rand(rows.shape), block by block
     l1 = p.rescale and p.rescale_to == "l1"
     before = float(delta.abs().sum()) if l1 else 0.0
-    for block in steps.row_blocks(rows):
+    blocks = steps.row_blocks(rows)  # the sorts run ahead on --threads threads; the draws stay in order
+    for block, order in zip(blocks, steps.ordered_map(steps.ascending_order, blocks)):
         uniform = draws.take(block.numel()).view(block.shape)
-        probs = steps.della_probabilities(block, density, epsilon)
+        probs = steps.della_probabilities(block, density, epsilon, order)
         keep = uniform < probs
         if p.rescale and not l1:
             block.div_(probs)

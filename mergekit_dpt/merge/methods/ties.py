@@ -87,10 +87,14 @@ def ties_combine(base: torch.Tensor | None, deltas: Sequence[torch.Tensor], weig
     return elect_and_merge(deltas, weights, zero_sign(p.zero_sign, stats), p.disjoint, p.elect) * p.lam
 
 
-def zero_elections(deltas: Sequence[torch.Tensor], weights: tuple[float, ...], p: TiesParams) -> torch.Tensor:
-    """Where the elected sum is exactly 0: the only entries that take the global majority sign."""
-    voters = [d if w == 1 else d * w for d, w in zip(deltas, weights)] if p.elect == "weighted" else list(deltas)
-    return steps.elect_sign(voters) == 0
+def zero_elections(deltas: Sequence[torch.Tensor], weights: tuple[float, ...], p: TiesParams,
+                   elected: torch.Tensor) -> torch.Tensor:
+    """Where the elected sum is exactly 0: the only entries that take the global majority sign.
+
+    ``elected`` is sign(sum_t w_t delta_t), the weighted election (PEFT's unweighted one is recomputed)."""
+    if p.elect == "weighted":
+        return elected == 0
+    return steps.elect_sign(list(deltas)) == 0
 
 
 TIES = MethodSpec(

@@ -48,8 +48,13 @@ def switch_thresholds(delta: torch.Tensor, drop_ratio: float) -> tuple[float, fl
     if delta.dtype != torch.float32 or delta.device.type != "cpu":
         return None
     flat = delta.reshape(-1).numpy()
-    positives, negatives = int(np.count_nonzero(flat > 0)), int(np.count_nonzero(flat < 0))
-    if int(np.count_nonzero(flat)) != positives + negatives:  # a NaN
+    positives = negatives = nonzero = 0
+    for start in range(0, flat.size, BLOCK):  # block by block: the comparisons stay in cache
+        part = flat[start : start + BLOCK]
+        positives += int(np.count_nonzero(part > 0))
+        negatives += int(np.count_nonzero(part < 0))
+        nonzero += int(np.count_nonzero(part))
+    if nonzero != positives + negatives:  # a NaN
         return None
     keep = 1 - Fraction(str(drop_ratio))
     kept_pos = math.floor(positives * keep) or positives  # too few entries: keep the whole group
