@@ -15,6 +15,7 @@ from __future__ import annotations
 from collections.abc import Iterator
 from typing import Any
 
+import numpy as np
 import torch
 
 from mergekit_dpt.checks import all_finite
@@ -80,7 +81,8 @@ class Folds:
         inside = self.topk.hold(deltas, masks)
         if inside is None:
             return
-        self.held.add(key, torch.nonzero(inside).reshape(-1), offset, base, deltas, masks, True)
+        index = torch.from_numpy(np.flatnonzero(inside.numpy()))  # NumPy's: several times torch's here
+        self.held.add(key, index, offset, base, deltas, masks, True)
         self._current = inside
         if self.held.count > HELD_CAP:
             self.failed, self.held = True, HeldSet()

@@ -17,7 +17,9 @@ from __future__ import annotations
 import os
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
+import numpy as np
 import torch
 
 from mergekit_dpt.merge import steps
@@ -91,6 +93,20 @@ class HeldSet:
                        torch.cat(parts.topk)[order])
 
 
+_NUMPY_FLOATS = (torch.float32, torch.float64, torch.float16)
+
+
+def _held_np(keep: Any, base: torch.Tensor, deltas: list[torch.Tensor], exclude: torch.Tensor | None) -> Any:
+    """Positions where ``keep`` and (some delta is nonzero or the base is +-0.0), less ``exclude``."""
+    moved = base.numpy() == 0
+    for d in deltas:
+        moved |= d.numpy() != 0
+    keep = keep & moved
+    if exclude is not None:
+        keep &= ~exclude.numpy()
+    return np.flatnonzero(keep)
+
+
 class MajorityFold:
     """Counts the elected signs of the merge pass and holds the sign-dependent entries."""
 
@@ -110,15 +126,17 @@ class MajorityFold:
         parts = [d if w == 1 else d * w for d, w in zip(deltas, self.weights)]
         elected = steps.elect_sign(parts)
         self.total += float(elected.sum())  # an integer: exact in any order
-        index = torch.nonzero(self.dependent(deltas, elected)).reshape(-1)  # few entries: filtered below
-        if index.numel():
-            moved = deltas[0][index] != 0
+        keep = self.dependent(deltas, elected)
+        if all(t.dtype in _NUMPY_FLOATS for t in (base, *deltas)):  # NumPy's bool ops: ~6x torch's here
+            index = torch.from_numpy(_held_np(keep.numpy(), base, deltas, exclude))
+        else:
+            moved = deltas[0] != 0
             for d in deltas[1:]:
-                moved |= d[index] != 0
-            keep = moved | (base[index] == 0)
+                moved |= d != 0
+            keep &= moved | (base == 0)
             if exclude is not None:
-                keep &= ~exclude[index]
-            index = index[keep]
+                keep &= ~exclude
+            index = torch.nonzero(keep).reshape(-1)
         self.held.add(key, index, offset, base, deltas, eligible, False)
 
     @property

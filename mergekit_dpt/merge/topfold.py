@@ -27,8 +27,9 @@ import math
 import os
 import random
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
+import numpy as np
 import torch
 
 from mergekit_dpt.merge.selection import CHUNK, chunk_name
@@ -100,6 +101,10 @@ class TopKFold:
         held: torch.Tensor | None = None
         for t, br in self.brackets.items():
             n = deltas[t].numel()
+            if masks[t] is None and deltas[t].dtype == torch.float32 and self.kdtype == torch.int32:
+                inside = self._inside_np(t, deltas[t], br)  # NumPy's compares: ~2x torch's bool ops here
+                held = inside.clone() if held is None else held.logical_or_(inside)
+                continue
             keys = magnitude_keys(deltas[t], self.kdtype, out=self._buffers.get("keys", n, self.kdtype))
             if masks[t] is not None:
                 exclude_ineligible(keys, masks[t])  # type: ignore[arg-type]
@@ -108,6 +113,19 @@ class TopKFold:
             inside = torch.ge(keys, br.lo, out=self._buffers.get("in", n, torch.bool)).logical_xor_(ge_hi)
             held = inside.clone() if held is None else held.logical_or_(inside)
         return held
+
+    def _inside_np(self, t: int, delta: torch.Tensor, br: Bracket) -> torch.Tensor:
+        """:meth:`hold` for one float32 task without a mask: the same keys and counts, in NumPy."""
+        n = delta.numel()
+        keys = self._buffers.get("keys", n, torch.int32).numpy()
+        ge_hi = self._buffers.get("hi", n, torch.bool).numpy()
+        inside = self._buffers.get("in", n, torch.bool)
+        np.bitwise_and(delta.reshape(-1).numpy().view(np.int32), 0x7FFF_FFFF, out=keys)
+        np.greater_equal(keys, br.hi, out=ge_hi)
+        self.above[t] = self.above.get(t, 0) + int(np.count_nonzero(ge_hi))
+        np.greater_equal(keys, br.lo, out=inside.numpy())
+        np.logical_xor(inside.numpy(), ge_hi, out=inside.numpy())
+        return inside
 
     def resolve(self, held: HeldSet, order: list[str]) -> list[Selection] | None:
         """The exact selections from the held keys; None when a threshold lies outside its bracket."""
@@ -232,9 +250,9 @@ def _sample(inputs: InputSet, tasks: list[int],
             (torch.empty(0, dtype=kdtype), torch.empty(0, dtype=torch.int32)) for t in tasks}
 
 
-def _at_rank(keys: torch.Tensor, j: int) -> int:
-    """The j-th largest key (1-based)."""
-    return int(torch.kthvalue(keys, keys.numel() - j + 1).values)
+def _at_rank(ordered: Any, j: int) -> int:
+    """The j-th largest (1-based) of keys sorted ascending (a NumPy array)."""
+    return int(ordered[ordered.shape[0] - j])
 
 
 def _bracket(keys: torch.Tensor, runs: torch.Tensor, p: float, kdtype: torch.dtype) -> tuple[int, int] | None:
@@ -242,7 +260,8 @@ def _bracket(keys: torch.Tensor, runs: torch.Tensor, p: float, kdtype: torch.dty
     m = keys.numel()
     if m < MIN_SAMPLE:
         return None
-    center = _at_rank(keys, min(m, max(1, math.ceil(p * m))))
+    ordered = np.sort(keys.numpy())  # one sort (SIMD) answers the three ranks below
+    center = _at_rank(ordered, min(m, max(1, math.ceil(p * m))))
     size = torch.bincount(runs.long()).double()
     hits = torch.bincount(runs[keys >= center].long(), minlength=size.numel()).double()
     blocks = int((size > 0).sum())
@@ -253,7 +272,7 @@ def _bracket(keys: torch.Tensor, runs: torch.Tensor, p: float, kdtype: torch.dty
     j_hi, j_lo = math.floor(m * (p - width)), math.ceil(m * (p + width))
     if j_hi < 1 or j_lo > m:
         return None
-    hi, lo = _at_rank(keys, j_hi), _at_rank(keys, j_lo)
+    hi, lo = _at_rank(ordered, j_hi), _at_rank(ordered, j_lo)
     if lo <= 0:
         return None
     return lo, max(hi, lo + 1)
