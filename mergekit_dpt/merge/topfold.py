@@ -2,7 +2,8 @@
 
 A global top-K% selection needs the threshold magnitude of every task before any tensor can be
 trimmed; the exact streaming selection reads every input once or twice for it before the merge pass.
-Folded, it costs one sampled pass (1/``STEP`` of the coordinates, runs of ``RUN`` entries) instead:
+Folded, it costs one sampled pass (1/``STEP`` of the coordinates, at most about ``SAMPLE_MAX`` per task,
+in runs of ``RUN`` entries) instead:
 
 1. the sample gives, per task, a two-sided key bracket ``[lo, hi)`` holding the threshold key with
    high probability: ``WIDTH`` standard errors each side, the error taken from the runs' own
@@ -50,7 +51,8 @@ if TYPE_CHECKING:
     from mergekit_dpt.merge.majority import HeldSet
     from mergekit_dpt.merge.reading import InputSet
 
-STEP = 32  # one coordinate in STEP is sampled
+STEP = 32  # at least one coordinate in STEP is sampled ...
+SAMPLE_MAX = 1 << 23  # ... and at most about this many per task (memory flat in model size)
 RUN = 4096  # contiguous entries per sampled run
 WIDTH = 6.0  # standard errors each side of the sampled threshold
 MIN_SAMPLE = 4096  # fewer sampled coordinates of a task: no bracket (the exact path runs)
@@ -205,10 +207,15 @@ def _eligible(inputs: InputSet, t: int) -> int:
     return total
 
 
-def _ranges(key: str, n: int) -> list[tuple[int, int]]:
-    """Runs of ``RUN`` entries, one per window of ``RUN * STEP`` at a seeded offset (a smaller
+def sample_step(n_scope: int) -> int:
+    """One coordinate in this many is sampled: ``STEP``, or more past ``SAMPLE_MAX * STEP`` coordinates."""
+    return max(STEP, -(-n_scope // SAMPLE_MAX))
+
+
+def _ranges(key: str, n: int, step: int) -> list[tuple[int, int]]:
+    """Runs of ``RUN`` entries, one per window of ``RUN * step`` at a seeded offset (a smaller
     tensor, or the last part of one, is sampled with the probability of its size)."""
-    span = RUN * STEP
+    span = RUN * step
     rng = random.Random(f"topfold/{key}")
     out = []
     for start in range(0, n, span):
@@ -226,8 +233,9 @@ def _sample(inputs: InputSet, tasks: list[int],
     keys: dict[int, list[torch.Tensor]] = {t: [] for t in tasks}
     runs: dict[int, list[torch.Tensor]] = {t: [] for t in tasks}
     counter = 0
+    step = sample_step(sum(inputs.numel(k) for k in inputs.keys))
     for key in inputs.keys:
-        ranges = _ranges(key, inputs.numel(key))
+        ranges = _ranges(key, inputs.numel(key), step)
         if not ranges:
             continue
         lengths = torch.tensor([b - a for a, b in ranges])

@@ -170,3 +170,31 @@ def test_patches_land_where_they_belong(tmp_path: Path, monkeypatch: pytest.Monk
     with open_checkpoint(tmp_path / "out.safetensors") as out:
         for k, v in expected.items():
             assert torch.equal(out.get_tensor(k).reshape(-1), v)
+
+
+def test_the_sample_is_capped_and_the_output_stays_exact(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, small: None,
+) -> None:
+    """Past SAMPLE_MAX * STEP coordinates the sample keeps about SAMPLE_MAX of them per task (its
+    memory stays flat in model size): a sparser sample, a wider bracket, the same bytes."""
+    assert topfold.sample_step(10) == topfold.STEP
+    assert topfold.sample_step(topfold.SAMPLE_MAX * topfold.STEP * 5) == topfold.STEP * 5
+    base, fts, _ = _inputs(tmp_path, torch.float32, False)
+    sizes: list[int] = []
+    sample = topfold._sample
+
+    def spy(inputs: Any, tasks: list[int], kdtype: torch.dtype) -> Any:
+        found = sample(inputs, tasks, kdtype)
+        sizes.extend(int(found[t][0].numel()) for t in tasks)
+        return found
+
+    monkeypatch.setattr(topfold, "_sample", spy)
+    seen = _spy(monkeypatch)
+    full = _merge(tmp_path, monkeypatch, "1", "ties", {"k": 20}, base, fts, None)
+    uncapped = list(sizes)
+    monkeypatch.setattr(topfold, "SAMPLE_MAX", 1200)  # the scope: 7,728 coordinates, so a step of 7
+    monkeypatch.setattr(topfold, "MIN_SAMPLE", 16)
+    sizes.clear()
+    capped = _merge(tmp_path, monkeypatch, "1", "ties", {"k": 20}, base, fts, None)
+    assert all(c < u for c, u in zip(sizes, uncapped)) and seen["redone"] == 0
+    assert capped == full == _merge(tmp_path, monkeypatch, "0", "ties", {"k": 20}, base, fts, None)
