@@ -125,7 +125,7 @@ class Folds:
 
     def _votes(self, deltas: list[torch.Tensor]) -> float:
         weights = self.merger.plan.weights
-        return float(steps.elect_sign([d if w == 1 else d * w for d, w in zip(deltas, weights)]).sum())
+        return float(steps.elect_sign(steps.weighted(deltas, weights)).sum())
 
     def _merge(self, key: str, chunk: int, part: Entries, deltas: list[torch.Tensor]) -> Iterator[Patch]:
         merger = self.merger

@@ -123,8 +123,7 @@ class MajorityFold:
         """One chunk of tensor ``key`` (flat entries from ``offset``): the deltas ``combine`` sees.
 
         ``exclude``: entries the top-K fold already holds (their elected signs are corrected later)."""
-        parts = [d if w == 1 else d * w for d, w in zip(deltas, self.weights)]
-        elected = steps.elect_sign(parts)
+        elected = steps.elect_sign(steps.weighted(deltas, self.weights))
         self.total += float(elected.sum())  # an integer: exact in any order
         keep = self.dependent(deltas, elected)
         if all(t.dtype in _NUMPY_FLOATS for t in (base, *deltas)):  # NumPy's bool ops: ~6x torch's here

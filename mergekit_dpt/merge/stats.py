@@ -103,12 +103,14 @@ def keep_all(rule: TieRule, n: int) -> Selection:
     return Selection(rule, n, n, n, None, None, True, torch.int32, {})
 
 
-def _count(n_scope: int, percent: float, n_eligible: int, min_keep: int = 0) -> int:
+def task_count(n_scope: int, percent: float, n_eligible: int, min_keep: int = 0) -> int:
+    """The count a task keeps: K% of the scope (at least ``min_keep``), at most its eligible coordinates."""
     k = max(keep_count(n_scope, percent), min(min_keep, n_scope))
     return min(k, n_eligible)
 
 
-def _full(request: TopK, task: int) -> bool:
+def keeps_everything(request: TopK, task: int) -> bool:
+    """Whether ``task``'s K = 100 under a rule that keeps ties (no threshold needed)."""
     return request.percent[task] == 100 and request.rule is not TieRule.STRICT_GT
 
 
@@ -155,9 +157,9 @@ def _select(
     out = [keep_all(rule, sizes.get(t, 0)) for t in range(num_tasks)]
     wanted: list[tuple[int, int]] = []
     for t in range(num_tasks):
-        if _full(request, t) and eligible is None:
+        if keeps_everything(request, t) and eligible is None:
             continue
-        k = _count(n_scope, request.percent[t], sizes.get(t, 0), request.min_keep)
+        k = task_count(n_scope, request.percent[t], sizes.get(t, 0), request.min_keep)
         quick = fast(rule, t, k) if fast is not None else None
         if quick is not None:
             out[t] = quick

@@ -161,6 +161,11 @@ def shrink(values: torch.Tensor, threshold: float, inclusive: bool = False,
     return torch.hardshrink(values, threshold, out=out) if out is not None else torch.hardshrink(values, threshold)
 
 
+def weighted(deltas: Sequence[torch.Tensor], weights: Sequence[float]) -> list[torch.Tensor]:
+    """w_t * delta_t for each task (the delta itself where w_t = 1: no copy)."""
+    return [d if w == 1 else d * w for d, w in zip(deltas, weights)]
+
+
 def elect_sign(weighted: Sequence[torch.Tensor], zero_sign: float = 0.0,
                out: torch.Tensor | None = None) -> torch.Tensor:
     """sign(sum_t weighted_t), the TIES 'mass' election; a zero sum takes ``zero_sign``.

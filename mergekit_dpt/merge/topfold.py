@@ -34,7 +34,7 @@ import numpy as np
 import torch
 
 from mergekit_dpt.merge.selection import CHUNK, chunk_name
-from mergekit_dpt.merge.stats import TopK, _count, _full, keep_all
+from mergekit_dpt.merge.stats import TopK, keep_all, keeps_everything, task_count
 from mergekit_dpt.select import (
     Selection,
     TieRule,
@@ -157,8 +157,7 @@ class TopKFold:
                 for c, count in zip(chunks.tolist(), counts.tolist()):
                     names.append(chunk_name(t, key, c))
                     per_chunk[names[-1]] = count
-            k = _count(self.n_scope, self.request.percent[t], self.sizes[t], self.request.min_keep)
-            out[t] = selection_from_answer(rule, self.sizes[t], k, self.kdtype, threshold,
+            out[t] = selection_from_answer(rule, self.sizes[t], br.k, self.kdtype, threshold,
                                            above + int((pool > threshold).sum()), int((pool == threshold).sum()),
                                            per_chunk, names)
         return [s for s in out if s is not None]
@@ -175,10 +174,10 @@ def plan_fold(request: TopK, inputs: InputSet) -> TopKFold | None:
     ranks: dict[int, tuple[int, int]] = {}
     rule = request.rule
     for t in range(inputs.num_tasks):
-        if _full(request, t) and not inputs.has_masks:
+        if keeps_everything(request, t) and not inputs.has_masks:
             fixed[t] = keep_all(rule, sizes[t])
             continue
-        k = _count(n_scope, request.percent[t], sizes[t], request.min_keep)
+        k = task_count(n_scope, request.percent[t], sizes[t], request.min_keep)
         rank = requested_rank(k, sizes[t], rule)
         if rank is None:
             everything = rule is TieRule.TIES_REFERENCE and sizes[t] > 0 and k >= sizes[t]

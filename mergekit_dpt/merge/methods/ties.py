@@ -70,7 +70,7 @@ def elect_and_merge(deltas: Sequence[torch.Tensor], weights: Sequence[float], ze
 
     ``elect="unweighted"`` is PEFT's rule: the sign of sum_t tau_t, and the agreeing weighted entries
     divided by how many tasks agree (the same as "weighted" when every weight is 1)."""
-    weighted = [d if w == 1 else d * w for d, w in zip(deltas, weights)]
+    weighted = steps.weighted(deltas, weights)
     if elect == "weighted":
         return steps.disjoint_merge(weighted, weights, steps.elect_sign(weighted, zero), disjoint)
     return steps.disjoint_merge(weighted, (1.0,) * len(weights), steps.elect_sign(deltas, zero), disjoint)
